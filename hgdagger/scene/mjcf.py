@@ -1,0 +1,173 @@
+"""The MJCF of the folding scene: gym-aloha's bimanual ViperX, a tiled table and a flexcomp cloth.
+
+Layout (metres, world frame): the table top is the plane z = 0; the arms' bases stand at x = -0.469 (left)
+and x = +0.469 (right), y = 0.5, facing each other; the cloth lies flat around (0, 0.5). Cameras: `top`
+(looking straight down, image up = +y) and one on each wrist (gym-aloha's `left_wrist`, `right_wrist`).
+
+Why the table is tiles: MuJoCo caps contacts at 50 per body-flex pair, so one table body under a cloth of
+64+ vertices lets vertices sink; small static tiles, each its own body, keep every vertex supported.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from importlib.resources import files
+from pathlib import Path
+
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.garments import Garment
+from hgdagger.scene.meshes import decimated
+
+ARMS = ("left", "right")
+ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
+FINGER_RANGE = (0.021, 0.057)  # m, left finger slide; the right finger mirrors it
+# The point midway between the fingertips, in the gripper_link frame (measured on the finger meshes).
+PINCH_OFFSET = (0.135, 0.0, 0.0)
+TABLE_HALF = (0.6, 0.38)  # m, half extent in x and y around (0, TABLE_Y)
+TABLE_Y = 0.6
+TILE = 0.1  # m, tile edge
+CLOTH_CENTER = (0.0, 0.5)
+CLOTH_HEIGHT = 0.006  # m, vertex centres above the table when flat (about the contact radius)
+CLOTH_RADIUS = 0.005  # m, vertex contact radius
+# Actuator gains as gym-aloha ships them for joint-position control.
+_GAINS = {"waist": 800, "shoulder": 1600, "elbow": 800, "forearm_roll": 10, "wrist_angle": 50, "wrist_rotate": 20}
+_FORCES = {"waist": 150, "shoulder": 300, "elbow": 100, "forearm_roll": 100}
+
+
+def aloha_assets() -> Path:
+    """The folder of gym-aloha's ViperX meshes and MJCF."""
+    return Path(str(files("gym_aloha") / "assets"))
+
+
+def _arm_body(side: str) -> ET.Element:
+    """The arm's body tree: each mesh geom split into a hidden collision geom and a decimated visual one,
+    a wrist camera that looks along the fingers, and the pinch site the grasp model measures from."""
+    root = ET.parse(aloha_assets() / f"vx300s_{side}.xml").getroot()
+    body = root.find("body")
+    assert body is not None
+    gripper = body.find(f".//body[@name='vx300s_{side}/gripper_link']")
+    assert gripper is not None
+    for camera in gripper.findall("camera"):
+        gripper.remove(camera)
+    # Mounted above the gripper, looking forward along +x and 45 degrees down, image up = gripper +z.
+    ET.SubElement(gripper, "camera", name=f"{side}_wrist", pos="0.0 0 0.10", fovy="75",
+                  xyaxes="0 -1 0 0.707 0 0.707")
+    ET.SubElement(gripper, "site", name=f"{side}_pinch", pos=" ".join(map(str, PINCH_OFFSET)), size="0.004",
+                  rgba="1 0.8 0 0", group="4")
+    for parent in body.iter("body"):
+        for geom in list(parent.findall("geom")):
+            if geom.get("type") != "mesh":
+                continue
+            mesh = geom.get("mesh", "")
+            visual = ET.Element("geom", {k: v for k, v in geom.attrib.items() if k in ("pos", "quat", "euler")})
+            visual.set("type", "mesh")
+            visual.set("mesh", f"{mesh}_visual")
+            visual.set("contype", "0")
+            visual.set("conaffinity", "0")
+            visual.set("group", "2")
+            visual.set("mass", "0")
+            finger = "finger" in mesh
+            visual.set("rgba", "0.75 0.75 0.78 1" if finger else "0.16 0.16 0.18 1")
+            geom.set("group", "3")
+            parent.append(visual)
+    return body
+
+
+def _assets(keep: float) -> ET.Element:
+    asset = ET.Element("asset")
+    deps = ET.parse(aloha_assets() / "vx300s_dependencies.xml").getroot().find("asset")
+    assert deps is not None
+    for mesh in deps.findall("mesh"):
+        source = aloha_assets() / mesh.get("file", "")
+        scale = mesh.get("scale", "1 1 1")
+        ET.SubElement(asset, "mesh", name=mesh.get("name", ""), file=str(source), scale=scale)
+        light = decimated(source, keep) if keep < 1.0 else source
+        ET.SubElement(asset, "mesh", name=f"{mesh.get('name')}_visual", file=str(light), scale=scale)
+    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="256", height="256",
+                  rgb1="0.42 0.40 0.36", rgb2="0.38 0.36 0.33")
+    ET.SubElement(asset, "material", name="table", texture="grid", texrepeat="6 4")
+    return asset
+
+
+def _table(world: ET.Element) -> None:
+    hx, hy = TABLE_HALF
+    ET.SubElement(world, "geom", name="table_top", type="box", size=f"{hx} {hy} 0.02",
+                  pos=f"0 {TABLE_Y} -0.02", material="table", contype="0", conaffinity="0", group="1")
+    nx, ny = round(2 * hx / TILE), round(2 * hy / TILE)
+    tx, ty = 2 * hx / nx, 2 * hy / ny
+    for i in range(nx):
+        for j in range(ny):
+            x = -hx + (i + 0.5) * tx
+            y = TABLE_Y - hy + (j + 0.5) * ty
+            tile = ET.SubElement(world, "body", name=f"tile_{i}_{j}", pos=f"{x:.4f} {y:.4f} -0.01")
+            ET.SubElement(tile, "geom", type="box", size=f"{tx / 2:.4f} {ty / 2:.4f} 0.01", group="3",
+                          friction="1 0.005 0.0001")
+
+
+def _cloth(world: ET.Element, garment: Garment, scale: float) -> None:
+    nx, ny = garment.count
+    sx, sy = (s * scale for s in garment.size)
+    cx, cy = CLOTH_CENTER
+    flex = ET.SubElement(
+        world, "flexcomp", name="cloth", type="grid", dim="2", count=f"{nx} {ny} 1",
+        spacing=f"{sx / (nx - 1):.5f} {sy / (ny - 1):.5f} 0.01", pos=f"{cx} {cy} {CLOTH_HEIGHT}",
+        radius=f"{CLOTH_RADIUS}", mass=f"{garment.mass * scale * scale:.5f}",
+        rgba=" ".join(f"{c:g}" for c in garment.rgba),
+    )
+    ET.SubElement(flex, "edge", equality="true", damping="0.002")
+    ET.SubElement(flex, "contact", condim="3", friction=f"{garment.friction} 0.005 0.0001", solref="0.01 1",
+                  solimp="0.95 0.99 0.0001", selfcollide="none")
+
+
+def _actuators(root: ET.Element) -> None:
+    act = ET.SubElement(root, "actuator")
+    for side in ARMS:
+        for joint in ARM_JOINTS:
+            rng = "-3.14158 3.14158"
+            attrs = {"joint": f"vx300s_{side}/{joint}", "kp": str(_GAINS[joint]), "ctrlrange": rng,
+                     "name": f"{side}_{joint}"}
+            if joint in _FORCES:
+                attrs["forcerange"] = f"-{_FORCES[joint]} {_FORCES[joint]}"
+            ET.SubElement(act, "position", attrs)
+        lo, hi = FINGER_RANGE
+        ET.SubElement(act, "position", joint=f"vx300s_{side}/left_finger", kp="200", ctrlrange=f"{lo} {hi}",
+                      name=f"{side}_left_finger")
+        ET.SubElement(act, "position", joint=f"vx300s_{side}/right_finger", kp="200", ctrlrange=f"-{hi} -{lo}",
+                      name=f"{side}_right_finger")
+
+
+def build_mjcf(config: SceneConfig, garment: Garment | None, scale: float = 1.0) -> str:
+    """The scene's MJCF text. `garment=None` gives the arms and table only (the model IK solves on)."""
+    root = ET.Element("mujoco", model="hgdagger_fold")
+    ET.SubElement(root, "compiler", angle="radian", autolimits="true", inertiafromgeom="auto",
+                  inertiagrouprange="4 5")
+    ET.SubElement(root, "option", timestep=f"{config.timestep}", integrator="implicitfast",
+                  solver=config.solver, iterations=str(config.iterations), tolerance=f"{config.tolerance:g}",
+                  cone="pyramidal")
+    visual = ET.SubElement(root, "visual")
+    ET.SubElement(visual, "quality", shadowsize="0", offsamples="0")
+    ET.SubElement(visual, "global", offwidth=str(max(640, config.image_width)),
+                  offheight=str(max(480, config.image_height)))
+    ET.SubElement(visual, "headlight", ambient="0.45 0.45 0.45", diffuse="0.5 0.5 0.5", specular="0.1 0.1 0.1")
+    ET.SubElement(visual, "map", znear="0.02")
+    root.append(_assets(config.visual_keep))
+    world = ET.SubElement(root, "worldbody")
+    ET.SubElement(world, "light", directional="true", castshadow="false", diffuse="0.35 0.35 0.35",
+                  pos="0 0 2", dir="0 0.3 -1")
+    ET.SubElement(world, "camera", name="top", pos="0 0.56 0.72", xyaxes="1 0 0 0 1 0", fovy="58")
+    _table(world)
+    for side in ARMS:
+        world.append(_arm_body(side))
+    if garment is not None:
+        _cloth(world, garment, scale)
+        eq = ET.SubElement(root, "equality")
+        for side in ARMS:
+            # Retargeted at run time to the grasped vertex's body (see grasp.py); inactive until then.
+            ET.SubElement(eq, "connect", name=f"grasp_{side}", body1=f"vx300s_{side}/gripper_link",
+                          body2="cloth_0", anchor=" ".join(map(str, PINCH_OFFSET)), active="false",
+                          solref="0.01 1")
+    contact = ET.SubElement(root, "contact")
+    for side in ARMS:
+        ET.SubElement(contact, "exclude", body1=f"vx300s_{side}", body2=f"vx300s_{side}/shoulder_link")
+    _actuators(root)
+    return ET.tostring(root, encoding="unicode")

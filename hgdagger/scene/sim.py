@@ -1,0 +1,226 @@
+"""The folding scene: reset by seed, step 14 joint targets at the control rate, observe three views.
+
+`FoldingScene` owns one MuJoCo model per cloth size (the cloth's rest shape is compiled, so size jitter
+picks one of a few discrete scales, each compiled once), the grasp model and the cameras. It ends an
+episode on success, on the time limit or when the simulation blows up (never raising for that).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.garments import Task, get_task
+from hgdagger.scene.grasp import GraspAssist
+from hgdagger.scene.metrics import FoldOutcome, flat_grid, fold_outcome
+from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
+from hgdagger.scene.observation import HOME, STATE_DIM, Observation, finger_to_opening, opening_to_finger
+from hgdagger.scene.render import Cameras
+
+SCALES = 5  # discrete cloth sizes spanning 1 +- size_jitter
+MAX_SPEED = 50.0  # rad/s or m/s; any dof faster than this means the simulation has blown up
+CRUMPLE_HEIGHT = 0.12  # m
+SETTLE_TIME = 1.0  # s of physics after a crumple drop, before the episode starts
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What one control step did. `done` is set on success, time-out or blow-up (then `failure` says why)."""
+
+    t: float
+    outcome: FoldOutcome
+    done: bool
+    failure: str | None
+
+
+class _Compiled:
+    """A compiled model with its data, grasp model, cameras and index tables."""
+
+    def __init__(self, config: SceneConfig, task: Task, scale: float) -> None:
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(config, task.garment, scale))
+        self.data = mujoco.MjData(self.model)
+        self.grasp = GraspAssist(self.model)
+        self.cameras: Cameras | None = None
+        m = self.model
+        self.arm_qadr = np.array(
+            [m.jnt_qposadr[m.joint(f"vx300s_{s}/{j}").id] for s in ARMS for j in ARM_JOINTS]
+        )
+        self.finger_qadr = {s: m.jnt_qposadr[m.joint(f"vx300s_{s}/left_finger").id] for s in ARMS}
+        self.rfinger_qadr = {s: m.jnt_qposadr[m.joint(f"vx300s_{s}/right_finger").id] for s in ARMS}
+        self.arm_ctrl = np.array([m.actuator(f"{s}_{j}").id for s in ARMS for j in ARM_JOINTS])
+        self.finger_ctrl = {s: (m.actuator(f"{s}_left_finger").id, m.actuator(f"{s}_right_finger").id) for s in ARMS}
+        self.vert_qadr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in m.flex_vertbodyid])
+        self.vert_body_pos = m.body_pos[m.flex_vertbodyid].copy()
+        lo, hi = m.jnt_range[[m.joint(f"vx300s_{s}/{j}").id for s in ARMS for j in ARM_JOINTS]].T
+        self.arm_lo, self.arm_hi = lo, hi
+
+
+class FoldingScene:
+    """The simulated folding task. Call `reset(seed)`, then `step(action)` until `info.done`."""
+
+    def __init__(self, config: SceneConfig | None = None) -> None:
+        self.config = config or SceneConfig()
+        self.task = get_task(self.config.task)
+        j = self.config.size_jitter
+        self.scales = tuple(np.linspace(1 - j, 1 + j, SCALES)) if j > 0 else (1.0,)
+        self._compiled: dict[int, _Compiled] = {}
+        self._c: _Compiled | None = None
+        self.seed: int | None = None
+        self.start_verts = np.zeros((0, 3))
+        self.command = HOME.copy()
+        self.t = 0.0
+        self.blown_up = False
+
+    # -- episode ------------------------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        """Start an episode whose cloth pose, size and (with crumple) drop are drawn from `seed`."""
+        if not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise UsageError(f"seed must be a non-negative integer, not {seed!r}.")
+        cfg = self.config
+        rng = np.random.default_rng(int(seed))
+        k = int(rng.integers(len(self.scales)))
+        if k not in self._compiled:
+            self._compiled[k] = _Compiled(cfg, self.task, self.scales[k])
+        c = self._c = self._compiled[k]
+        m, d = c.model, c.data
+        mujoco.mj_resetData(m, d)
+        c.grasp.reset(d)
+        offset = tuple(rng.uniform(-cfg.position_jitter, cfg.position_jitter, size=2))
+        yaw = float(rng.uniform(-cfg.yaw_jitter, cfg.yaw_jitter))
+        verts = flat_grid(self.task, self.scales[k], yaw, offset)
+        if cfg.crumple:
+            verts = self._crumpled(verts, rng)
+        d.qpos[c.vert_qadr[:, None] + np.arange(3)] = verts - c.vert_body_pos
+        self.command = HOME.copy()
+        self._set_arm_qpos(HOME)
+        self._apply(self.command)
+        mujoco.mj_forward(m, d)
+        if cfg.crumple:
+            for _ in range(int(SETTLE_TIME / m.opt.timestep)):
+                mujoco.mj_step(m, d)
+        d.time = 0.0
+        self.seed, self.t, self.blown_up = int(seed), 0.0, False
+        self.start_verts = d.flexvert_xpos.copy()
+        return self.observe()
+
+    def _crumpled(self, flat: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Lift the flat cloth and bend it by a smooth random height field, to be dropped and settled."""
+        centre = flat[:, :2].mean(axis=0)
+        rel = flat[:, :2] - centre
+        waves = rng.normal(0, 1, size=(3, 2))
+        phase = rng.uniform(0, 2 * np.pi, size=3)
+        z = sum(0.02 * np.sin(rel @ w * 12 + p) for w, p in zip(waves, phase))
+        lifted = flat.copy()
+        lifted[:, 2] = CRUMPLE_HEIGHT + z
+        return lifted
+
+    def _set_arm_qpos(self, q14: np.ndarray) -> None:
+        c = self._require()
+        arm = np.concatenate([q14[0:6], q14[7:13]])
+        c.data.qpos[c.arm_qadr] = arm
+        for s, gi in (("left", 6), ("right", 13)):
+            f = float(opening_to_finger(q14[gi]))
+            c.data.qpos[c.finger_qadr[s]] = f
+            c.data.qpos[c.rfinger_qadr[s]] = -f
+
+    def _apply(self, action: np.ndarray) -> None:
+        c = self._require()
+        arm = np.concatenate([action[0:6], action[7:13]])
+        c.data.ctrl[c.arm_ctrl] = np.clip(arm, c.arm_lo, c.arm_hi)
+        for s, gi in (("left", 6), ("right", 13)):
+            f = float(opening_to_finger(action[gi]))
+            lf, rf = c.finger_ctrl[s]
+            c.data.ctrl[lf], c.data.ctrl[rf] = f, -f
+
+    def step(self, action: np.ndarray) -> StepInfo:
+        """Hold the 14 joint targets `action` for one control period and judge the result."""
+        c = self._require()
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (STATE_DIM,):
+            raise ValueError(f"action must have shape ({STATE_DIM},), got {action.shape}")
+        if not np.all(np.isfinite(action)):
+            raise ValueError("action contains NaN or inf; the executor must reject it before the simulator")
+        self.command = action.copy()
+        self._apply(action)
+        m, d = c.model, c.data
+        bad_before = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
+        command = {"left": float(action[6]), "right": float(action[13])}
+        for _ in range(self.config.substeps):
+            mujoco.mj_step(m, d)
+            c.grasp.update(d, self.openings(), command)
+        self.t += 1.0 / self.config.control_hz
+        if (
+            d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad_before
+            or not np.all(np.isfinite(d.qpos))
+            or np.max(np.abs(d.qvel)) > MAX_SPEED
+        ):
+            self.blown_up = True
+        outcome = self.outcome()
+        failure = None
+        if self.blown_up:
+            failure = "simulation became unstable"
+        elif self.t >= self.task.time_limit - 1e-9 and not outcome.success:
+            failure = "time limit"
+        return StepInfo(self.t, outcome, outcome.success or failure is not None, failure)
+
+    # -- state --------------------------------------------------------------------------------------------
+    def _require(self) -> _Compiled:
+        if self._c is None:
+            raise RuntimeError("call reset(seed) before using the scene")
+        return self._c
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._require().model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._require().data
+
+    def openings(self) -> dict[str, float]:
+        c = self._require()
+        return {s: float(finger_to_opening(c.data.qpos[c.finger_qadr[s]])) for s in ARMS}
+
+    def qpos(self) -> np.ndarray:
+        """(14,) joint positions in the ALOHA layout."""
+        c = self._require()
+        arm = c.data.qpos[c.arm_qadr]
+        o = self.openings()
+        return np.concatenate([arm[:6], [o["left"]], arm[6:], [o["right"]]])
+
+    def cloth(self) -> np.ndarray:
+        """(N, 3) cloth vertex positions, m (privileged state)."""
+        return self._require().data.flexvert_xpos.copy()
+
+    def held(self, arm: str) -> int | None:
+        """The cloth vertex `arm` holds, or None."""
+        return self._require().grasp.held(arm)
+
+    def pinch(self, arm: str) -> np.ndarray:
+        """(3,) world position of the point between `arm`'s fingertips."""
+        c = self._require()
+        return c.data.site_xpos[c.grasp.site[arm]].copy()
+
+    def outcome(self) -> FoldOutcome:
+        holding = any(self.held(a) is not None for a in ARMS)
+        if self.blown_up:
+            return FoldOutcome(False, 0.0, (), 0.0, 0.0, False)
+        return fold_outcome(self.task, self.cloth(), self.start_verts, holding)
+
+    def observe(self) -> Observation:
+        c = self._require()
+        if c.cameras is None:
+            cfg = self.config
+            c.cameras = Cameras(c.model, cfg.cameras, cfg.image_height, cfg.image_width)
+        return Observation(c.cameras.render(c.data), self.qpos(), self.task.instruction, self.t)
+
+    def close(self) -> None:
+        for c in self._compiled.values():
+            if c.cameras is not None:
+                c.cameras.close()
+        self._compiled.clear()
+        self._c = None
