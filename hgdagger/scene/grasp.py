@@ -18,7 +18,7 @@ import numpy as np
 
 BIND_OPENING = 0.6  # the closing fingers bind the cloth when the opening falls through this
 RELEASE_OPENING = 0.5  # a command to open past this releases the cloth
-BIND_RADIUS = 0.022  # m, how far from the pinch point a vertex may be and still be caught
+BIND_RADIUS = 0.025  # m, how far from the pinch point a vertex may be and still be caught
 
 
 @dataclass

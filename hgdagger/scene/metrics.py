@@ -2,9 +2,11 @@
 
 A fold succeeds when, with both grippers released and the whole cloth on the table:
 - every grasped corner lies within `task.tolerance` (xy) of the corner it was laid onto, and low (on it);
-- the corners laid onto stayed within `task.drift` of where they were when the episode started;
-- the folded edge kept `task.width_kept` of its width (a fold that drags and narrows the cloth fails).
-The last two catch folds that "hit the targets" by dragging the far edge along.
+- the corners laid onto lie within `task.drift` of their place in the reference layout;
+- the folded edge kept `task.width_kept` of its reference width (a fold that drags and narrows fails).
+The last two catch folds that "hit the targets" by dragging the far edge along. The reference layout is
+the cloth lying flat where the episode's seed put it (the scene keeps it; with a crumple drop it is the
+flat layout above which the cloth was dropped), so the judgement does not depend on who moved the cloth.
 """
 
 from __future__ import annotations
@@ -38,24 +40,24 @@ def on_table(verts: np.ndarray) -> bool:
     return bool(np.all((np.abs(x) <= hx) & (np.abs(y - TABLE_Y) <= hy) & (z > -0.02)))
 
 
-def fold_outcome(task: Task, verts: np.ndarray, start: np.ndarray, holding: bool) -> FoldOutcome:
-    """Judge the cloth state `verts` (N, 3) against `start` (N, 3), the state when the episode began."""
+def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: bool) -> FoldOutcome:
+    """Judge the cloth state `verts` (N, 3) against the flat `reference` layout (N, 3)."""
     g = task.garment
     errors, closeness, drift = [], [], 0.0
     laid = True
     for move in task.moves:
         a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
         err = float(np.linalg.norm(verts[a, :2] - verts[b, :2]))
-        err0 = max(float(np.linalg.norm(start[a, :2] - start[b, :2])), 1e-6)
+        err0 = max(float(np.linalg.norm(reference[a, :2] - reference[b, :2])), 1e-6)
         errors.append(err)
         closeness.append(float(np.clip(1.0 - err / err0, 0.0, 1.0)))
         laid &= bool(verts[a, 2] < LAID_HEIGHT)
-        drift = max(drift, float(np.linalg.norm(verts[b, :2] - start[b, :2])))
+        drift = max(drift, float(np.linalg.norm(verts[b, :2] - reference[b, :2])))
     targets = sorted({g.vertex(g.corner(m.onto)) for m in task.moves})
     width_ratio = 1.0
     if len(targets) >= 2:
         now = np.linalg.norm(verts[targets[0], :2] - verts[targets[-1], :2])
-        before = max(float(np.linalg.norm(start[targets[0], :2] - start[targets[-1], :2])), 1e-6)
+        before = max(float(np.linalg.norm(reference[targets[0], :2] - reference[targets[-1], :2])), 1e-6)
         width_ratio = float(now / before)
     table = on_table(verts)
     success = (

@@ -21,8 +21,8 @@ from hgdagger.scene.meshes import decimated
 ARMS = ("left", "right")
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 FINGER_RANGE = (0.021, 0.057)  # m, left finger slide; the right finger mirrors it
-# The point midway between the fingertips, in the gripper_link frame (measured on the finger meshes).
-PINCH_OFFSET = (0.135, 0.0, 0.0)
+# The point between the finger pads, 8 mm short of the tips, in the gripper_link frame (from the meshes).
+PINCH_OFFSET = (0.146, 0.0, 0.0)
 TABLE_HALF = (0.6, 0.38)  # m, half extent in x and y around (0, TABLE_Y)
 TABLE_Y = 0.6
 TILE = 0.1  # m, tile edge

@@ -25,11 +25,16 @@ SCALES = 5  # discrete cloth sizes spanning 1 +- size_jitter
 MAX_SPEED = 50.0  # rad/s or m/s; any dof faster than this means the simulation has blown up
 CRUMPLE_HEIGHT = 0.12  # m
 SETTLE_TIME = 1.0  # s of physics after a crumple drop, before the episode starts
+SUCCESS_HOLD = 0.5  # s a fold must stay successful (cloth settled after release) to end the episode
 
 
 @dataclass(frozen=True)
 class StepInfo:
-    """What one control step did. `done` is set on success, time-out or blow-up (then `failure` says why)."""
+    """What one control step did.
+
+    `done` is set once the fold has stayed successful for SUCCESS_HOLD (the completion time is `t` then),
+    at the time limit, or on a blow-up; `failure` says why an episode ended unsuccessfully.
+    """
 
     t: float
     outcome: FoldOutcome
@@ -70,13 +75,13 @@ class FoldingScene:
         self._compiled: dict[int, _Compiled] = {}
         self._c: _Compiled | None = None
         self.seed: int | None = None
-        self.start_verts = np.zeros((0, 3))
+        self.reference = np.zeros((0, 3))
         self.command = HOME.copy()
         self.t = 0.0
         self.blown_up = False
 
     # -- episode ------------------------------------------------------------------------------------------
-    def reset(self, seed: int) -> Observation:
+    def reset(self, seed: int) -> None:
         """Start an episode whose cloth pose, size and (with crumple) drop are drawn from `seed`."""
         if not isinstance(seed, (int, np.integer)) or seed < 0:
             raise UsageError(f"seed must be a non-negative integer, not {seed!r}.")
@@ -92,6 +97,7 @@ class FoldingScene:
         offset = tuple(rng.uniform(-cfg.position_jitter, cfg.position_jitter, size=2))
         yaw = float(rng.uniform(-cfg.yaw_jitter, cfg.yaw_jitter))
         verts = flat_grid(self.task, self.scales[k], yaw, offset)
+        self.reference = verts
         if cfg.crumple:
             verts = self._crumpled(verts, rng)
         d.qpos[c.vert_qadr[:, None] + np.arange(3)] = verts - c.vert_body_pos
@@ -104,8 +110,7 @@ class FoldingScene:
                 mujoco.mj_step(m, d)
         d.time = 0.0
         self.seed, self.t, self.blown_up = int(seed), 0.0, False
-        self.start_verts = d.flexvert_xpos.copy()
-        return self.observe()
+        self._success_since: float | None = None
 
     def _crumpled(self, flat: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Lift the flat cloth and bend it by a smooth random height field, to be dropped and settled."""
@@ -160,12 +165,17 @@ class FoldingScene:
         ):
             self.blown_up = True
         outcome = self.outcome()
+        if not outcome.success:
+            self._success_since = None
+        elif self._success_since is None:
+            self._success_since = self.t
+        settled = self._success_since is not None and self.t - self._success_since >= SUCCESS_HOLD - 1e-9
         failure = None
         if self.blown_up:
             failure = "simulation became unstable"
-        elif self.t >= self.task.time_limit - 1e-9 and not outcome.success:
+        elif self.t >= self.task.time_limit - 1e-9 and not settled:
             failure = "time limit"
-        return StepInfo(self.t, outcome, outcome.success or failure is not None, failure)
+        return StepInfo(self.t, outcome, settled or failure is not None, failure)
 
     # -- state --------------------------------------------------------------------------------------------
     def _require(self) -> _Compiled:
@@ -209,7 +219,7 @@ class FoldingScene:
         holding = any(self.held(a) is not None for a in ARMS)
         if self.blown_up:
             return FoldOutcome(False, 0.0, (), 0.0, 0.0, False)
-        return fold_outcome(self.task, self.cloth(), self.start_verts, holding)
+        return fold_outcome(self.task, self.cloth(), self.reference, holding)
 
     def observe(self) -> Observation:
         c = self._require()

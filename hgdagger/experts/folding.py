@@ -1,0 +1,224 @@
+"""A closed-loop scripted folding expert on privileged state (cloth vertices, grasp state).
+
+It keeps no plan that the state could contradict: every tick it reads which vertex each gripper holds and
+where the corners lie, decides what each arm must do now, and moves a commanded pinch point towards that
+goal at a bounded speed, solved into joint targets by IK. So it can take control at any moment of an
+episode (after a policy, an operator or random actions) and still finish:
+
+1. restore: a corner the fold lays onto (an anchor) that lies more than `restore_at` from its place in the
+   reference layout is picked up and put back there first (re-spreading a dragged or bunched cloth);
+2. fold: each arm grasps its corner, both lift together once both hold, carry over the target corner
+   (re-aimed every tick), lower, release and retreat. A missed grasp re-opens and tries again; a gripper
+   holding the wrong vertex drops it; a corner released off target is grasped again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.garments import Move
+from hgdagger.scene.mjcf import ARMS, CLOTH_HEIGHT
+from hgdagger.scene.sim import FoldingScene
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExpertConfig:
+    """Heights in m above the table, speeds in m/s, times in s."""
+
+    hover: float = 0.06
+    carry_height: float = 0.08  # apex of the carry arc
+    reach: float = 0.96  # share of the fold's half-length the arc spans (slack for the hanging cloth)
+    place_height: float = 0.016
+    grasp_height: float = 0.015  # pinch point above the table when closing (fingertips 8 mm lower)
+    speed: float = 0.3
+    carry_speed: float = 0.2
+    reach_tol: float = 0.01
+    close_time: float = 0.35
+    release_time: float = 0.25
+    restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
+    done_tol: float = 0.02  # a laid corner within this of its target needs no more work
+    joint_speed: float = 3.0  # rad/s, the fastest any joint target may move (large re-orientations)
+
+    def __post_init__(self) -> None:
+        if min(self.speed, self.carry_speed, self.reach_tol) <= 0:
+            raise UsageError("expert speeds and tolerances must be positive.")
+
+
+@dataclass
+class _Arm:
+    """Per-arm controller state: the current job, its phase, the phase's start time, the commanded pinch."""
+
+    job: str = "idle"
+    phase: str = ""
+    since: float = 0.0
+    pinch: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    opening: float = 1.0
+    angle: float = np.pi
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class FoldingExpert:
+    """Scripted expert: `reset(scene)` at (or after) the start of an episode, then `action(scene)` each tick."""
+
+    def __init__(self, config: ExpertConfig | None = None, scene_config: SceneConfig | None = None) -> None:
+        self.config = config or ExpertConfig()
+        self.ik = BimanualIK(scene_config)
+        self.arms: dict[str, _Arm] = {}
+
+    def reset(self, scene: FoldingScene) -> None:
+        """Take control from the scene's current state (any moment of an episode)."""
+        self.ik.set_joints(scene.qpos())
+        self.arms = {a: _Arm(pinch=scene.pinch(a), opening=scene.openings()[a], since=scene.t) for a in ARMS}
+        self.last = scene.qpos()
+
+    # -- deciding ------------------------------------------------------------------------------------------
+    def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray]]:
+        """Per arm: (job, vertex to handle, where it must go (3,)) from the state alone."""
+        task, g, cfg = scene.task, scene.task.garment, self.config
+        jobs: dict[str, tuple[str, int, np.ndarray]] = {}
+        for stage in task.stages:
+            pending = {}
+            for move in stage:
+                a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
+                if np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > cfg.restore_at and scene.held(move.arm) != a:
+                    pending[move.arm] = ("restore", b, scene.reference[b])
+                elif not self._laid(scene, verts, move):
+                    # Aim at the anchor's reference place, not where it is now: chasing an anchor that the
+                    # fold drags would drag it further.
+                    pending[move.arm] = ("fold", a, scene.reference[b])
+            if pending:
+                jobs.update(pending)
+                break
+        return jobs
+
+    def _laid(self, scene: FoldingScene, verts: np.ndarray, move: Move) -> bool:
+        g = scene.task.garment
+        a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
+        return (
+            scene.held(move.arm) is None
+            and np.linalg.norm(verts[a, :2] - verts[b, :2]) < self.config.done_tol
+            and verts[a, 2] < 0.03
+        )
+
+    # -- acting --------------------------------------------------------------------------------------------
+    def action(self, scene: FoldingScene) -> np.ndarray:
+        """14 joint targets for this tick."""
+        if not self.arms:
+            self.reset(scene)
+        cfg, t, verts = self.config, scene.t, scene.cloth()
+        dt = 1.0 / scene.config.control_hz
+        jobs = self._jobs(scene, verts)
+        holding = {a: scene.held(a) for a in ARMS}
+        targets = {}
+        for arm in ARMS:
+            st = self.arms[arm]
+            job, vertex, dest = jobs.get(arm, ("retreat", -1, np.zeros(3)))
+            if job != st.job:
+                st.job, st.phase, st.since = job, "", t
+            here = scene.pinch(arm)
+            if holding[arm] is not None and holding[arm] != vertex:
+                goal, opening, speed = here + [0, 0, 0.02], 1.0, cfg.speed  # wrong vertex: let go
+            elif job == "retreat":
+                goal, opening, speed = self._retreat(arm, st, here), 1.0, cfg.speed
+            elif holding[arm] == vertex:
+                partners = [a for a in ARMS if a != arm and jobs.get(a, ("",))[0] == job]
+                lag = max([self.arms[p].angle if holding[p] == jobs[p][1] else np.pi for p in partners],
+                          default=0.0)
+                # A fold turns the corner about the fold line; a restore carries it from where it was picked.
+                origin = scene.reference[vertex] if job == "fold" else None
+                # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:
+                # steer the vertex, not the pinch point, onto the destination.
+                offset = here - verts[vertex]
+                goal, opening, speed = self._carry(st, verts[vertex], origin, dest, lag, t, dt)
+                goal = goal + offset
+            else:
+                goal, opening, speed = self._grasp(st, here, verts[vertex], t)
+            step = goal - st.pinch
+            dist = np.linalg.norm(step)
+            limit = speed / scene.config.control_hz
+            st.pinch = goal.copy() if dist <= limit else st.pinch + step * (limit / dist)
+            st.opening = opening
+            targets[arm] = PinchTarget(st.pinch, top_down(arm, st.pinch), opening)
+        q = self.ik.solve(targets, dt=dt)
+        limit = cfg.joint_speed * dt
+        q = np.concatenate([np.clip(q[:6], self.last[:6] - limit, self.last[:6] + limit), q[6:7],
+                            np.clip(q[7:13], self.last[7:13] - limit, self.last[7:13] + limit), q[13:]])
+        self.last = q
+        return q
+
+    def _enter(self, st: _Arm, phase: str, t: float) -> None:
+        st.phase, st.since = phase, t
+
+    def _grasp(self, st: _Arm, here: np.ndarray, vertex: np.ndarray, t: float) -> tuple[np.ndarray, float, float]:
+        cfg = self.config
+        above = np.array([vertex[0], vertex[1], max(vertex[2], 0.0) + cfg.hover])
+        down = np.array([vertex[0], vertex[1], max(vertex[2] - CLOTH_HEIGHT, 0.0) + cfg.grasp_height])
+        if st.phase not in ("approach", "descend", "close", "reopen"):
+            # A closed gripper must open above the cloth before it can grasp.
+            self._enter(st, "approach" if st.opening > 0.5 else "reopen", t)
+        if st.phase == "reopen":
+            if t - st.since > cfg.release_time:
+                self._enter(st, "approach", t)
+            return here + [0, 0, 0.01], 1.0, cfg.speed
+        if st.phase == "approach":
+            if np.linalg.norm(here[:2] - above[:2]) < cfg.reach_tol and abs(here[2] - above[2]) < 2 * cfg.reach_tol:
+                self._enter(st, "descend", t)
+            return above, 1.0, cfg.speed
+        if st.phase == "descend":
+            if np.linalg.norm(here - down) < cfg.reach_tol or t - st.since > 1.5:
+                self._enter(st, "close", t)
+            return down, 1.0, cfg.speed * 0.5
+        # close: still not holding after the fingers shut means a miss
+        if t - st.since > cfg.close_time + 0.3:
+            self._enter(st, "reopen", t)
+        return down, 0.0, cfg.speed * 0.5
+
+    def _carry(self, st: _Arm, here: np.ndarray, origin: np.ndarray | None, dest: np.ndarray, lag: float,
+               t: float, dt: float) -> tuple[np.ndarray, float, float]:
+        """Carry a held corner from `origin` round the fold line onto `dest`.
+
+        The corner travels a half-ellipse about the midpoint of origin and dest: lifting it straight to a
+        fixed height would need more cloth than the top layer has and drag the far edge along. `st.angle`
+        runs from pi (at the origin) to 0 (over the destination); `lag` is the angle of the slowest partner arm
+        (pi while it holds nothing yet), and no arm runs ahead of it, which would skew the fold.
+        """
+        cfg = self.config
+        if st.phase not in ("arc", "settle", "release"):
+            st.origin = here.copy() if origin is None else origin
+        origin = st.origin
+        mid = (origin + dest) / 2
+        radius = max(float(np.linalg.norm(dest[:2] - origin[:2])) / 2, 1e-3)
+        u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
+        place = np.array([dest[0], dest[1], max(dest[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
+        if st.phase not in ("arc", "settle", "release"):
+            along = float(np.dot(here[:2] - mid[:2], u[:2])) / radius
+            st.angle = float(np.arccos(np.clip(along, -1.0, 1.0)))
+            self._enter(st, "arc", t)
+        if st.phase == "arc":
+            if st.angle > lag - 0.15:
+                st.angle = max(0.0, st.angle - cfg.carry_speed / radius * dt)
+            point = mid + u * (np.cos(st.angle) * radius * cfg.reach) + [0, 0, np.sin(st.angle) * cfg.carry_height]
+            point[2] = max(point[2], place[2])
+            if st.angle <= 0.0 and np.linalg.norm(here - point) < 2 * cfg.reach_tol:
+                self._enter(st, "settle", t)
+            return point, 0.0, cfg.speed
+        if st.phase == "settle":
+            if np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0:
+                self._enter(st, "release", t)
+            return place, 0.0, cfg.speed * 0.3
+        return place, 1.0, cfg.speed * 0.3
+
+    def _retreat(self, arm: str, st: _Arm, here: np.ndarray) -> np.ndarray:
+        if st.phase != "back":
+            st.phase = "up" if here[2] < self.config.hover + 0.03 else "back"
+        if st.phase == "up":
+            if here[2] > self.config.hover + 0.02:
+                st.phase = "back"
+            return np.array([here[0], here[1], self.config.hover + 0.04])
+        side = -1.0 if arm == "left" else 1.0
+        return np.array([0.27 * side, 0.5, 0.15])

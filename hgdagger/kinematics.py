@@ -1,0 +1,96 @@
+"""Inverse kinematics for both arms: pinch-point targets -> 14 joint targets (mink, on an arms-only model).
+
+Used by the scripted expert and by the browser operator's gizmos. The model is the scene's MJCF without
+the cloth, so the solve costs well under a millisecond per tick. Targets below the table are lifted to
+`MIN_HEIGHT`, and joint limits are enforced by mink's configuration limit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mink
+import mujoco
+import numpy as np
+
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
+from hgdagger.scene.observation import HOME
+
+MIN_HEIGHT = 0.004  # m, lowest pinch-point height above the table top
+ARM_BASE = {"left": np.array([-0.469, 0.5, 0.0]), "right": np.array([0.469, 0.5, 0.0])}
+
+
+def top_down(arm: str, position: np.ndarray, tilt: float = 0.0) -> np.ndarray:
+    """(3, 3) gripper rotation pointing the fingers down, their closing axis across the arm's reach.
+
+    `tilt` (rad) leans the fingers back towards the arm's base, which eases far reaches.
+    """
+    radial = position[:2] - ARM_BASE[arm][:2]
+    r = np.array([*radial / max(np.linalg.norm(radial), 1e-6), 0.0])
+    x = np.array([0.0, 0.0, -1.0]) * np.cos(tilt) + r * np.sin(tilt)
+    z = r * np.cos(tilt) - np.array([0.0, 0.0, -1.0]) * np.sin(tilt)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=1)
+
+
+@dataclass(frozen=True)
+class PinchTarget:
+    """Where one gripper's pinch point should be: position (3,) m, rotation (3, 3), opening in [0, 1]."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    opening: float
+
+
+class BimanualIK:
+    """Differential IK for both arms at once; keeps its own solution between calls (warm start)."""
+
+    def __init__(self, config: SceneConfig | None = None, iterations: int = 3) -> None:
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(config or SceneConfig(), None))
+        self.configuration = mink.Configuration(self.model)
+        self.iterations = iterations
+        self.tasks = {
+            arm: mink.FrameTask(f"{arm}_pinch", "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-3)
+            for arm in ARMS
+        }
+        self.posture = mink.PostureTask(self.model, cost=1e-3)
+        self.limits = [mink.ConfigurationLimit(self.model)]
+        m = self.model
+        self.qadr = np.array([m.jnt_qposadr[m.joint(f"vx300s_{s}/{j}").id] for s in ARMS for j in ARM_JOINTS])
+        self.q = self.configuration.q.copy()
+        self.set_joints(HOME)
+        self.posture.set_target(self.q)
+
+    def set_joints(self, q14: np.ndarray) -> None:
+        """Restart the solve from the 14-number joint state `q14` (e.g. the robot's measured pose)."""
+        self.q[self.qadr] = np.concatenate([q14[0:6], q14[7:13]])
+        self.configuration.update(self.q)
+
+    def pinch_pose(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        """(position (3,), rotation (3, 3)) of `arm`'s pinch point in the current solution."""
+        t = self.configuration.get_transform_frame_to_world(f"{arm}_pinch", "site")
+        return t.translation().copy(), t.rotation().as_matrix().copy()
+
+    def solve(self, targets: dict[str, PinchTarget], dt: float = 0.02) -> np.ndarray:
+        """14 joint targets reaching `targets` (arms not named keep their pose), gripper openings included."""
+        tasks: list[mink.Task] = [self.posture]
+        openings = {}
+        for arm in ARMS:
+            if arm in targets:
+                tgt = targets[arm]
+                pos = np.array(tgt.position, dtype=np.float64)
+                pos[2] = max(pos[2], MIN_HEIGHT)
+                self.tasks[arm].set_target(
+                    mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(tgt.rotation), pos)
+                )
+                tasks.append(self.tasks[arm])
+                openings[arm] = tgt.opening
+        for _ in range(self.iterations):
+            vel = mink.solve_ik(self.configuration, tasks, dt, solver="daqp", damping=1e-4, limits=self.limits)
+            self.configuration.integrate_inplace(vel, dt)
+        q = self.configuration.q[self.qadr]
+        self.q = self.configuration.q.copy()
+        return np.concatenate(
+            [q[:6], [openings.get("left", 1.0)], q[6:], [openings.get("right", 1.0)]]
+        )
