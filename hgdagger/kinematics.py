@@ -17,7 +17,7 @@ from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
 from hgdagger.scene.observation import HOME
 
-MIN_HEIGHT = 0.004  # m, lowest pinch-point height above the table top
+MIN_HEIGHT = 0.012  # m, lowest pinch-point height: fingertips stay 4 mm above the table top
 ARM_BASE = {"left": np.array([-0.469, 0.5, 0.0]), "right": np.array([0.469, 0.5, 0.0])}
 
 
@@ -46,10 +46,11 @@ class PinchTarget:
 class BimanualIK:
     """Differential IK for both arms at once; keeps its own solution between calls (warm start)."""
 
-    def __init__(self, config: SceneConfig | None = None, iterations: int = 3) -> None:
+    def __init__(self, config: SceneConfig | None = None, iterations: int = 3, joint_speed: float = 3.0) -> None:
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(config or SceneConfig(), None))
         self.configuration = mink.Configuration(self.model)
         self.iterations = iterations
+        self.joint_speed = joint_speed  # rad/s; a large re-orientation is spread over several ticks
         self.tasks = {
             arm: mink.FrameTask(f"{arm}_pinch", "site", position_cost=1.0, orientation_cost=0.3, lm_damping=1e-3)
             for arm in ARMS
@@ -89,8 +90,11 @@ class BimanualIK:
         for _ in range(self.iterations):
             vel = mink.solve_ik(self.configuration, tasks, dt, solver="daqp", damping=1e-4, limits=self.limits)
             self.configuration.integrate_inplace(vel, dt)
-        q = self.configuration.q[self.qadr]
-        self.q = self.configuration.q.copy()
+        step = self.joint_speed * dt
+        q_all = np.clip(self.configuration.q, self.q - step, self.q + step)
+        self.configuration.update(q_all)
+        self.q = q_all
+        q = q_all[self.qadr]
         return np.concatenate(
             [q[:6], [openings.get("left", 1.0)], q[6:], [openings.get("right", 1.0)]]
         )

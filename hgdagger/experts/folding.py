@@ -42,7 +42,6 @@ class ExpertConfig:
     release_time: float = 0.25
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
     done_tol: float = 0.02  # a laid corner within this of its target needs no more work
-    joint_speed: float = 3.0  # rad/s, the fastest any joint target may move (large re-orientations)
 
     def __post_init__(self) -> None:
         if min(self.speed, self.carry_speed, self.reach_tol) <= 0:
@@ -74,7 +73,6 @@ class FoldingExpert:
         """Take control from the scene's current state (any moment of an episode)."""
         self.ik.set_joints(scene.qpos())
         self.arms = {a: _Arm(pinch=scene.pinch(a), opening=scene.openings()[a], since=scene.t) for a in ARMS}
-        self.last = scene.qpos()
 
     # -- deciding ------------------------------------------------------------------------------------------
     def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray]]:
@@ -144,12 +142,7 @@ class FoldingExpert:
             st.pinch = goal.copy() if dist <= limit else st.pinch + step * (limit / dist)
             st.opening = opening
             targets[arm] = PinchTarget(st.pinch, top_down(arm, st.pinch), opening)
-        q = self.ik.solve(targets, dt=dt)
-        limit = cfg.joint_speed * dt
-        q = np.concatenate([np.clip(q[:6], self.last[:6] - limit, self.last[:6] + limit), q[6:7],
-                            np.clip(q[7:13], self.last[7:13] - limit, self.last[7:13] + limit), q[13:]])
-        self.last = q
-        return q
+        return self.ik.solve(targets, dt=dt)
 
     def _enter(self, st: _Arm, phase: str, t: float) -> None:
         st.phase, st.since = phase, t

@@ -26,6 +26,8 @@ PINCH_OFFSET = (0.146, 0.0, 0.0)
 TABLE_HALF = (0.6, 0.38)  # m, half extent in x and y around (0, TABLE_Y)
 TABLE_Y = 0.6
 TILE = 0.1  # m, tile edge
+# Deep tiles: a vertex pressed below the top is pushed back up, never out through a thin slab's bottom.
+TILE_DEPTH = 0.1
 CLOTH_CENTER = (0.0, 0.5)
 CLOTH_HEIGHT = 0.006  # m, vertex centres above the table when flat (about the contact radius)
 CLOTH_RADIUS = 0.005  # m, vertex contact radius
@@ -99,8 +101,8 @@ def _table(world: ET.Element) -> None:
         for j in range(ny):
             x = -hx + (i + 0.5) * tx
             y = TABLE_Y - hy + (j + 0.5) * ty
-            tile = ET.SubElement(world, "body", name=f"tile_{i}_{j}", pos=f"{x:.4f} {y:.4f} -0.01")
-            ET.SubElement(tile, "geom", type="box", size=f"{tx / 2:.4f} {ty / 2:.4f} 0.01", group="3",
+            tile = ET.SubElement(world, "body", name=f"tile_{i}_{j}", pos=f"{x:.4f} {y:.4f} {-TILE_DEPTH / 2}")
+            ET.SubElement(tile, "geom", type="box", size=f"{tx / 2:.4f} {ty / 2:.4f} {TILE_DEPTH / 2}", group="3",
                           friction="1 0.005 0.0001")
 
 

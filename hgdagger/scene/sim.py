@@ -78,6 +78,7 @@ class FoldingScene:
         self.reference = np.zeros((0, 3))
         self.command = HOME.copy()
         self.t = 0.0
+        self.steps = 0
         self.blown_up = False
 
     # -- episode ------------------------------------------------------------------------------------------
@@ -109,7 +110,7 @@ class FoldingScene:
             for _ in range(int(SETTLE_TIME / m.opt.timestep)):
                 mujoco.mj_step(m, d)
         d.time = 0.0
-        self.seed, self.t, self.blown_up = int(seed), 0.0, False
+        self.seed, self.t, self.steps, self.blown_up = int(seed), 0.0, 0, False
         self._success_since: float | None = None
 
     def _crumpled(self, flat: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -157,7 +158,8 @@ class FoldingScene:
         for _ in range(self.config.substeps):
             mujoco.mj_step(m, d)
             c.grasp.update(d, self.openings(), command)
-        self.t += 1.0 / self.config.control_hz
+        self.steps += 1
+        self.t = self.steps / self.config.control_hz
         if (
             d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > bad_before
             or not np.all(np.isfinite(d.qpos))

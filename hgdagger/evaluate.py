@@ -1,0 +1,108 @@
+"""Headless episodes of a controller on the folding scene, and their summary.
+
+A controller is anything with `reset(scene)` and `action(scene) -> (14,) joint targets`; the scripted
+expert reads privileged state through the scene, a policy reads `scene.observe()`. Episode i of a run
+with seed S uses seed S + i, so runs are reproducible and seed ranges can be held out.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Protocol
+
+import numpy as np
+
+from hgdagger.experts.random_motion import RandomMotion
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.sim import FoldingScene
+
+
+class Controller(Protocol):
+    def reset(self, scene: FoldingScene) -> None: ...
+
+    def action(self, scene: FoldingScene) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One episode. `duration` is the completion time in s; a failed episode counts as the time limit."""
+
+    seed: int
+    success: bool
+    duration: float
+    steps: int
+    progress: float
+    failure: str | None
+    wall_time: float
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    episodes: int
+    success_rate: float
+    mean_completion_time: float
+    time_limit: float
+    results: tuple[EpisodeResult, ...]
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["results"] = [asdict(r) for r in self.results]
+        return d
+
+
+def run_episode(scene: FoldingScene, controller: Controller, seed: int, perturb: float = 0.0) -> EpisodeResult:
+    """Reset to `seed`, optionally disturb for `perturb` s with random motion, then let `controller` finish."""
+    start = time.perf_counter()
+    scene.reset(seed)
+    steps, info = 0, None
+    if perturb > 0:
+        noise = RandomMotion(seed=seed + 1_000_003)
+        noise.reset(scene)
+        while scene.t < perturb - 1e-9:
+            info = scene.step(noise.action(scene))
+            steps += 1
+            if info.done:
+                break
+    if info is None or not info.done:
+        controller.reset(scene)
+        while True:
+            info = scene.step(controller.action(scene))
+            steps += 1
+            if info.done:
+                break
+    success = info.outcome.success and info.failure is None
+    duration = info.t if success else scene.task.time_limit
+    return EpisodeResult(seed, success, duration, steps, info.outcome.progress, info.failure,
+                         time.perf_counter() - start)
+
+
+def evaluate(
+    config: SceneConfig,
+    make_controller: Callable[[], Controller],
+    episodes: int,
+    seed: int,
+    perturb: float = 0.0,
+    progress: Callable[[EpisodeResult], None] | None = None,
+) -> EvalSummary:
+    """Run `episodes` episodes with seeds seed, seed+1, ...; `progress` is called after each."""
+    scene = FoldingScene(config)
+    controller = make_controller()
+    results = []
+    try:
+        for i in range(episodes):
+            result = run_episode(scene, controller, seed + i, perturb)
+            results.append(result)
+            if progress is not None:
+                progress(result)
+    finally:
+        scene.close()
+    limit = scene.task.time_limit
+    return EvalSummary(
+        episodes=episodes,
+        success_rate=float(np.mean([r.success for r in results])) if results else 0.0,
+        mean_completion_time=float(np.mean([r.duration for r in results])) if results else limit,
+        time_limit=limit,
+        results=tuple(results),
+    )
