@@ -41,7 +41,8 @@ class ExpertConfig:
     close_time: float = 0.35
     release_time: float = 0.25
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
-    done_tol: float = 0.02  # a laid corner within this of its target needs no more work
+    done_margin: float = 0.006  # a laid corner this far inside the task's tolerance needs no more work
+    started_at: float = 0.3  # share of the way to its target after which a fold counts as under way
 
     def __post_init__(self) -> None:
         if min(self.speed, self.carry_speed, self.reach_tol) <= 0:
@@ -75,22 +76,28 @@ class FoldingExpert:
         self.arms = {a: _Arm(pinch=scene.pinch(a), opening=scene.openings()[a], since=scene.t) for a in ARMS}
 
     # -- deciding ------------------------------------------------------------------------------------------
-    def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray]]:
-        """Per arm: (job, vertex to handle, where it must go (3,)) from the state alone."""
+    def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray, np.ndarray]]:
+        """Per arm, from the state alone: (job, vertex to handle, where its carry aims (3,), where it is laid (3,))."""
         task, g, cfg = scene.task, scene.task.garment, self.config
-        jobs: dict[str, tuple[str, int, np.ndarray]] = {}
+        jobs: dict[str, tuple[str, int, np.ndarray, np.ndarray]] = {}
         for stage in task.stages:
-            pending = {}
+            restores, folds = {}, {}
             for move in stage:
                 a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
-                if np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > cfg.restore_at and scene.held(move.arm) != a:
-                    pending[move.arm] = ("restore", b, scene.reference[b])
+                span = max(float(np.linalg.norm(scene.reference[a, :2] - scene.reference[b, :2])), 1e-6)
+                folded = 1.0 - float(np.linalg.norm(verts[a, :2] - verts[b, :2])) / span
+                # Once a fold is under way its anchor lies under the top layer: restoring it would undo it.
+                started = scene.held(move.arm) == a or folded > cfg.started_at
+                misplaced = np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > cfg.restore_at
+                if scene.held(move.arm) == b or (misplaced and not started):
+                    restores[move.arm] = ("restore", b, scene.reference[b], scene.reference[b])
                 elif not self._laid(scene, verts, move):
-                    # Aim at the anchor's reference place, not where it is now: chasing an anchor that the
-                    # fold drags would drag it further.
-                    pending[move.arm] = ("fold", a, scene.reference[b])
-            if pending:
-                jobs.update(pending)
+                    # The carry aims at the anchor's reference place, not where it is now (chasing an anchor
+                    # that the fold drags would drag it further); the last few cm go onto the anchor itself.
+                    folds[move.arm] = ("fold", a, scene.reference[b], verts[b])
+            # Every anchor of a stage is in place before any of its folds begins; idle arms stand back.
+            if restores or folds:
+                jobs.update(restores or folds)
                 break
         return jobs
 
@@ -99,7 +106,7 @@ class FoldingExpert:
         a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
         return (
             scene.held(move.arm) is None
-            and np.linalg.norm(verts[a, :2] - verts[b, :2]) < self.config.done_tol
+            and np.linalg.norm(verts[a, :2] - verts[b, :2]) < scene.task.tolerance - self.config.done_margin
             and verts[a, 2] < 0.03
         )
 
@@ -115,7 +122,7 @@ class FoldingExpert:
         targets = {}
         for arm in ARMS:
             st = self.arms[arm]
-            job, vertex, dest = jobs.get(arm, ("retreat", -1, np.zeros(3)))
+            job, vertex, dest, final = jobs.get(arm, ("retreat", -1, np.zeros(3), np.zeros(3)))
             if job != st.job:
                 st.job, st.phase, st.since = job, "", t
             here = scene.pinch(arm)
@@ -127,12 +134,13 @@ class FoldingExpert:
                 partners = [a for a in ARMS if a != arm and jobs.get(a, ("",))[0] == job]
                 lag = max([self.arms[p].angle if holding[p] == jobs[p][1] else np.pi for p in partners],
                           default=0.0)
+                ready = all(self.arms[p].phase in ("settle", "release") for p in partners)
                 # A fold turns the corner about the fold line; a restore carries it from where it was picked.
                 origin = scene.reference[vertex] if job == "fold" else None
                 # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:
                 # steer the vertex, not the pinch point, onto the destination.
                 offset = here - verts[vertex]
-                goal, opening, speed = self._carry(st, verts[vertex], origin, dest, lag, t, dt)
+                goal, opening, speed = self._carry(st, verts[vertex], origin, dest, final, lag, ready, t, dt)
                 goal = goal + offset
             else:
                 goal, opening, speed = self._grasp(st, here, verts[vertex], t)
@@ -171,14 +179,15 @@ class FoldingExpert:
             self._enter(st, "reopen", t)
         return down, 0.0, cfg.speed * 0.5
 
-    def _carry(self, st: _Arm, here: np.ndarray, origin: np.ndarray | None, dest: np.ndarray, lag: float,
-               t: float, dt: float) -> tuple[np.ndarray, float, float]:
-        """Carry a held corner from `origin` round the fold line onto `dest`.
+    def _carry(self, st: _Arm, here: np.ndarray, origin: np.ndarray | None, dest: np.ndarray, final: np.ndarray,
+               lag: float, ready: bool, t: float, dt: float) -> tuple[np.ndarray, float, float]:
+        """Carry a held corner from `origin` round the fold line over `dest`, and lay it on `final`.
 
         The corner travels a half-ellipse about the midpoint of origin and dest: lifting it straight to a
         fixed height would need more cloth than the top layer has and drag the far edge along. `st.angle`
         runs from pi (at the origin) to 0 (over the destination); `lag` is the angle of the slowest partner arm
-        (pi while it holds nothing yet), and no arm runs ahead of it, which would skew the fold.
+        (pi while it holds nothing yet), and no arm runs ahead of it, which would skew the fold. Both let go
+        together (`ready`: every partner has settled), since a corner released early is dragged by the other.
         """
         cfg = self.config
         if st.phase not in ("arc", "settle", "release"):
@@ -187,7 +196,7 @@ class FoldingExpert:
         mid = (origin + dest) / 2
         radius = max(float(np.linalg.norm(dest[:2] - origin[:2])) / 2, 1e-3)
         u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
-        place = np.array([dest[0], dest[1], max(dest[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
+        place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
         if st.phase not in ("arc", "settle", "release"):
             along = float(np.dot(here[:2] - mid[:2], u[:2])) / radius
             st.angle = float(np.arccos(np.clip(along, -1.0, 1.0)))
@@ -201,7 +210,7 @@ class FoldingExpert:
                 self._enter(st, "settle", t)
             return point, 0.0, cfg.speed
         if st.phase == "settle":
-            if np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0:
+            if ready and (np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0):
                 self._enter(st, "release", t)
             return place, 0.0, cfg.speed * 0.3
         return place, 1.0, cfg.speed * 0.3

@@ -61,8 +61,10 @@ class GraspAssist:
             if st.vertex is not None and command[arm] > RELEASE_OPENING:
                 data.eq_active[self.eq[arm]] = 0
                 st.vertex = None
-            elif st.vertex is None and st.last_opening >= BIND_OPENING > opening[arm] and command[arm] < RELEASE_OPENING:
-                self._bind(data, arm)
+            else:
+                closing = st.last_opening >= BIND_OPENING > opening[arm] and command[arm] < RELEASE_OPENING
+                if st.vertex is None and closing:
+                    self._bind(data, arm)
             st.last_opening = opening[arm]
 
     def _bind(self, data: mujoco.MjData, arm: str) -> None:

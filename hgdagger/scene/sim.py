@@ -119,7 +119,7 @@ class FoldingScene:
         rel = flat[:, :2] - centre
         waves = rng.normal(0, 1, size=(3, 2))
         phase = rng.uniform(0, 2 * np.pi, size=3)
-        z = sum(0.02 * np.sin(rel @ w * 12 + p) for w, p in zip(waves, phase))
+        z = sum(0.02 * np.sin(rel @ w * 12 + p) for w, p in zip(waves, phase, strict=True))
         lifted = flat.copy()
         lifted[:, 2] = CRUMPLE_HEIGHT + z
         return lifted

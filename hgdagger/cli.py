@@ -1,0 +1,117 @@
+"""The `hgdagger` command line. Every result-producing command takes --json.
+
+Exit codes: 0 success, 2 bad input (one line on stderr naming what is wrong and how to mend it),
+1 internal error (a traceback only with --debug).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from hgdagger.errors import HgdaggerError, UsageError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Human-gated DAgger for a flow-matching VLA folding cloth in MuJoCo.")
+_state = {"debug": False}
+
+
+@app.callback()
+def _main(debug: Annotated[bool, typer.Option(help="Show tracebacks for internal errors.")] = False) -> None:
+    _state["debug"] = debug
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"image size {text!r} is not HEIGHTxWIDTH, e.g. 240x320.") from None
+    return h, w
+
+
+def _emit(result: dict, as_json: bool, render) -> None:
+    if as_json:
+        print(json.dumps(result, indent=2))
+    else:
+        render(result)
+
+
+@app.command("eval")
+def eval_(
+    policy: Annotated[str, typer.Option(help="'expert' (the scripted expert) or a checkpoint folder.")] = "expert",
+    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 10,
+    seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
+    crumple: Annotated[bool, typer.Option(help="Drop the cloth from a height before each episode.")] = False,
+    perturb: Annotated[float, typer.Option(min=0.0, help="Seconds of random arm motion before the policy.")] = 0.0,
+    image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Run headless episodes; report success rate and mean completion time (failures count as the limit)."""
+    from rich.progress import Progress
+
+    from hgdagger.evaluate import evaluate
+    from hgdagger.experts import FoldingExpert
+    from hgdagger.scene import SceneConfig, get_task
+
+    if seed < 0:
+        raise UsageError(f"seed {seed} is negative; use a seed >= 0.")
+    get_task(task)
+    h, w = _image_size(image_size)
+    config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple)
+    if policy != "expert":
+        path = Path(policy)
+        if not path.exists():
+            raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
+        raise UsageError(f"{policy!r}: this version evaluates only --policy expert.")
+    with Progress(transient=True, disable=as_json) as bar:
+        job = bar.add_task(f"{policy} on {task}", total=episodes)
+        summary = evaluate(config, lambda: FoldingExpert(scene_config=config), episodes, seed, perturb,
+                           progress=lambda r: bar.advance(job))
+    result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
+              **summary.to_dict()}
+
+    def render(r: dict) -> None:
+        print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "
+              f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s)")
+
+    _emit(result, as_json, render)
+
+
+@app.command()
+def bench(
+    name: Annotated[str, typer.Argument(help="Benchmark name: sim.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Run a benchmark; it prints the measured figures and their ratio against its baseline."""
+    from hgdagger.bench import run_benchmark
+
+    result = run_benchmark(name)
+
+    def render(r: dict) -> None:
+        for key, value in r.items():
+            print(f"{key:>24}: {value:.3f}" if isinstance(value, float) else f"{key:>24}: {value}")
+
+    _emit(result, as_json, render)
+
+
+def main() -> None:
+    """Entry point: typer reports its own usage errors (exit 2); ours are one line and exit 2 too."""
+    try:
+        app()
+    except HgdaggerError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except Exception as e:  # noqa: BLE001 - the last line of defence of a CLI
+        if _state["debug"]:
+            raise
+        print(f"internal error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()
