@@ -86,10 +86,11 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
     }
 
 
-BENCHMARKS: dict[str, Callable[[], dict]] = {"sim": bench_sim}
+BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim}
 
 
-def run_benchmark(name: str) -> dict:
+def run_benchmark(name: str, seconds: float | None = None) -> dict:
+    """Run benchmark `name`; `seconds` shortens or lengthens the simulated time where it applies."""
     if name not in BENCHMARKS:
         raise unknown_name("benchmark", name, BENCHMARKS)
-    return BENCHMARKS[name]()
+    return BENCHMARKS[name]() if seconds is None else BENCHMARKS[name](seconds=seconds)

@@ -85,12 +85,13 @@ def eval_(
 @app.command()
 def bench(
     name: Annotated[str, typer.Argument(help="Benchmark name: sim.")],
+    seconds: Annotated[float | None, typer.Option(min=0.5, help="Simulated seconds to measure over.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Run a benchmark; it prints the measured figures and their ratio against its baseline."""
     from hgdagger.bench import run_benchmark
 
-    result = run_benchmark(name)
+    result = run_benchmark(name, seconds)
 
     def render(r: dict) -> None:
         for key, value in r.items():

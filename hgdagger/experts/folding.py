@@ -41,7 +41,7 @@ class ExpertConfig:
     close_time: float = 0.35
     release_time: float = 0.25
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
-    done_margin: float = 0.006  # a laid corner this far inside the task's tolerance needs no more work
+    done_margin: float = 0.0  # a laid corner this far inside the task's tolerance needs no more work
     started_at: float = 0.3  # share of the way to its target after which a fold counts as under way
 
     def __post_init__(self) -> None:

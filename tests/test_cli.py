@@ -1,0 +1,52 @@
+"""The command line as a user runs it: real subprocesses, exit codes, one-line errors, JSON results."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def hgdagger(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hgdagger.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_eval_expert_reports_success_and_completion_time_as_json():
+    r = hgdagger("eval", "--policy", "expert", "--task", "towel", "--episodes", "2", "--seed", "5000", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["episodes"] == 2 and len(out["results"]) == 2
+    assert [e["seed"] for e in out["results"]] == [5000, 5001]
+    assert 0.0 <= out["success_rate"] <= 1.0
+    expected = sum(e["duration"] for e in out["results"]) / 2
+    assert out["mean_completion_time"] == pytest.approx(expected)
+    assert all(e["duration"] == out["time_limit"] for e in out["results"] if not e["success"])
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["eval", "--task", "shirtt"], "unknown task 'shirtt'"),
+        (["eval", "--seed", "-1"], "seed -1 is negative"),
+        (["eval", "--image-size", "8x8"], "image height 8 is out of range"),
+        (["eval", "--image-size", "big"], "not HEIGHTxWIDTH"),
+        (["eval", "--policy", "/no/such/ckpt"], "no checkpoint at"),
+        (["bench", "physics"], "unknown benchmark 'physics'"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(args, needle):
+    r = hgdagger(*args)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    assert r.stdout == ""
+
+
+def test_bench_sim_reports_both_real_time_factors():
+    r = hgdagger("bench", "sim", "--seconds", "2", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["physics_rtf"] > out["physics_views_rtf"] > 0
+    assert out["views_cost_ratio"] == pytest.approx(out["physics_rtf"] / out["physics_views_rtf"], rel=1e-6)
+    assert out["peak_memory_mb"] > 0 and out["image_size"] == [240, 320]
