@@ -31,31 +31,38 @@ def peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def _record(scene: FoldingScene, seed: int, seconds: float) -> list[np.ndarray]:
+def _record(scene: FoldingScene, seed: int, seconds: float) -> list[tuple[int, list[np.ndarray]]]:
+    """Expert episodes (seed, actions) until `seconds` of control are recorded."""
     expert = FoldingExpert(scene_config=scene.config)
-    scene.reset(seed)
-    expert.reset(scene)
-    actions = []
-    while scene.t < seconds - 1e-9:
-        a = expert.action(scene)
-        actions.append(a)
-        if scene.step(a).done:
-            scene.reset(seed + len(actions))
-            expert.reset(scene)
-    return actions
+    episodes: list[tuple[int, list[np.ndarray]]] = []
+    total = 0
+    while total < seconds * scene.config.control_hz:
+        scene.reset(seed + len(episodes))
+        expert.reset(scene)
+        actions: list[np.ndarray] = []
+        while total < seconds * scene.config.control_hz:
+            actions.append(expert.action(scene))
+            total += 1
+            if scene.step(actions[-1]).done:
+                break
+        episodes.append((seed + len(episodes), actions))
+    return episodes
 
 
-def _replay(scene: FoldingScene, seed: int, actions: list[np.ndarray], render: bool) -> float:
-    scene.reset(seed)
-    if render:
-        scene.observe()  # build the renderer outside the timed loop
-    start = time.perf_counter()
-    for a in actions:
-        if scene.step(a).done:
-            scene.reset(seed)
+def _replay(scene: FoldingScene, episodes: list[tuple[int, list[np.ndarray]]], render: bool) -> float:
+    """Wall time of stepping (and, with `render`, observing) the recorded episodes again."""
+    elapsed = 0.0
+    for seed, actions in episodes:
+        scene.reset(seed)
         if render:
-            scene.observe()
-    return time.perf_counter() - start
+            scene.observe()  # build the renderer outside the timed loop
+        start = time.perf_counter()
+        for a in actions:
+            scene.step(a)
+            if render:
+                scene.observe()
+        elapsed += time.perf_counter() - start
+    return elapsed
 
 
 def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None = None) -> dict:
@@ -63,10 +70,11 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
     config = config or SceneConfig()
     scene = FoldingScene(config)
     try:
-        actions = _record(scene, seed, seconds)
-        sim_time = len(actions) / config.control_hz
-        physics = _replay(scene, seed, actions, render=False)
-        full = _replay(scene, seed, actions, render=True)
+        episodes = _record(scene, seed, seconds)
+        ticks = sum(len(actions) for _, actions in episodes)
+        sim_time = ticks / config.control_hz
+        physics = _replay(scene, episodes, render=False)
+        full = _replay(scene, episodes, render=True)
     finally:
         scene.close()
     return {
@@ -78,8 +86,8 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
         "physics_rtf": sim_time / physics,
         "physics_views_rtf": sim_time / full,
         "views_cost_ratio": full / physics,
-        "tick_ms_physics": 1000 * physics / len(actions),
-        "tick_ms_physics_views": 1000 * full / len(actions),
+        "tick_ms_physics": 1000 * physics / ticks,
+        "tick_ms_physics_views": 1000 * full / ticks,
         "goal_physics_views_rtf": 2.0,
         "peak_memory_mb": peak_memory_mb(),
         "machine": machine(),

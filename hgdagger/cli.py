@@ -83,6 +83,23 @@ def eval_(
 
 
 @app.command()
+def serve(
+    host: Annotated[str, typer.Option(help="Address to listen on; only 127.0.0.1 is private.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port to listen on.")] = 8080,
+    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Stop after this many episodes.")] = None,
+) -> None:
+    """Open the browser view of the folding scene (http://127.0.0.1:8080 by default)."""
+    from hgdagger.scene import get_task
+
+    get_task(task)
+    from ui.app import serve as run  # the UI is imported only by this command
+
+    run(host=host, port=port, task=task, seed=seed, episodes=episodes)
+
+
+@app.command()
 def bench(
     name: Annotated[str, typer.Argument(help="Benchmark name: sim.")],
     seconds: Annotated[float | None, typer.Option(min=0.5, help="Simulated seconds to measure over.")] = None,

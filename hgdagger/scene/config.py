@@ -14,8 +14,8 @@ SOLVERS = ("CG", "Newton")
 class SceneConfig:
     """How the folding scene is built and stepped.
 
-    The defaults are the measured trade-off recorded in docs/scene.md: an 8x8 towel, 5 ms steps with the
-    CG solver, four physics steps per 50 Hz control tick, decimated visual meshes and no shadows.
+    The defaults are the measured trade-off recorded in docs/scene.md: an 8x8 towel, 10 ms steps with the
+    Newton solver, two physics steps per 50 Hz control tick, decimated visual meshes and no shadows.
     """
 
     task: str = "towel"
@@ -23,8 +23,8 @@ class SceneConfig:
     image_width: int = 320
     cameras: tuple[str, ...] = CAMERAS
     control_hz: float = 50.0
-    timestep: float = 0.005  # s per physics step
-    solver: str = "CG"
+    timestep: float = 0.01  # s per physics step
+    solver: str = "Newton"
     iterations: int = 100
     tolerance: float = 1e-6
     crumple: bool = False  # drop the cloth from a height before the episode starts

@@ -38,17 +38,24 @@ def decimated(source: Path, keep: float) -> Path:
     if out.exists():
         return out
     mesh = trimesh.load(source, file_type="stl", force="mesh")
-    # Screw heads and nuts are dense, barely visible at camera resolution and resist decimation.
     parts = mesh.split(only_watertight=False)
     total = sum(p.area for p in parts)
-    mesh = trimesh.util.concatenate([p for p in parts if p.area >= MIN_PART_AREA * total])
-    faces = len(mesh.faces)
-    target = max(MIN_FACES, int(faces * keep))
-    if target < faces:
-        points, tris = fast_simplification.simplify(
-            np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces), 1.0 - target / faces
-        )
-        mesh = trimesh.Trimesh(points, tris, process=False)
+    target = max(MIN_FACES, int(len(mesh.faces) * keep))
+    light = []
+    for part in parts:
+        # Screw heads and nuts are dense, barely visible at camera resolution and resist decimation.
+        if part.area < MIN_PART_AREA * total:
+            continue
+        goal = max(12, int(target * part.area / total))
+        if goal < len(part.faces):
+            points, tris = fast_simplification.simplify(
+                np.asarray(part.vertices, dtype=np.float32), np.asarray(part.faces), 1.0 - goal / len(part.faces)
+            )
+            part = trimesh.Trimesh(points, tris, process=False)
+        if len(part.faces) > 3 * goal:  # open or non-manifold pieces barely decimate: their hull looks alike
+            part = part.convex_hull
+        light.append(part)
+    mesh = trimesh.util.concatenate(light)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".{os.getpid()}.tmp")
     mesh.export(tmp, file_type="stl")

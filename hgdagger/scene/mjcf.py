@@ -85,9 +85,8 @@ def _assets(keep: float) -> ET.Element:
         ET.SubElement(asset, "mesh", name=mesh.get("name", ""), file=str(source), scale=scale)
         light = decimated(source, keep) if keep < 1.0 else source
         ET.SubElement(asset, "mesh", name=f"{mesh.get('name')}_visual", file=str(light), scale=scale)
-    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="256", height="256",
-                  rgb1="0.42 0.40 0.36", rgb2="0.38 0.36 0.33")
-    ET.SubElement(asset, "material", name="table", texture="grid", texrepeat="6 4")
+    # A plain table: a texture costs ~0.8 ms per three views in software rendering.
+    ET.SubElement(asset, "material", name="table", rgba="0.40 0.38 0.35 1", specular="0.1")
     return asset
 
 
