@@ -1,7 +1,8 @@
 """Benchmarks: each measures a speed and its baseline in the same run and reports their ratio.
 
 `sim`: real-time factor of the folding scene at 50 Hz, physics alone and physics plus three camera views,
-replaying one recorded expert fold (so both runs simulate the same contacts).
+replaying recorded expert folds (so every run simulates the same contacts), and the same with the
+shipped, undecimated visual meshes.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import platform
 import resource
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -77,6 +79,12 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
         full = _replay(scene, episodes, render=True)
     finally:
         scene.close()
+    # The same replay with the shipped (undecimated) visual meshes: what decimation buys.
+    shipped = FoldingScene(replace(config, visual_keep=1.0))
+    try:
+        full_shipped = _replay(shipped, episodes, render=True)
+    finally:
+        shipped.close()
     return {
         "benchmark": "sim",
         "sim_seconds": sim_time,
@@ -86,6 +94,8 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
         "physics_rtf": sim_time / physics,
         "physics_views_rtf": sim_time / full,
         "views_cost_ratio": full / physics,
+        "physics_views_rtf_shipped_meshes": sim_time / full_shipped,
+        "decimation_speedup": full_shipped / full,
         "tick_ms_physics": 1000 * physics / ticks,
         "tick_ms_physics_views": 1000 * full / ticks,
         "goal_physics_views_rtf": 2.0,
