@@ -82,6 +82,103 @@ def eval_(
     _emit(result, as_json, render)
 
 
+def dataset_path(name: str) -> Path:
+    """`--dataset NAME` is datasets/NAME; anything with a slash (or an existing folder) is a path."""
+    if "/" in name or name.startswith(".") or Path(name).is_dir():
+        return Path(name)
+    return Path("datasets") / name
+
+
+@app.command()
+def demos(
+    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of expert episodes.")] = 20,
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
+    image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Record the scripted expert's episodes as round 0 (demonstrations) of a dataset."""
+    from rich.progress import Progress
+
+    from hgdagger.demos import record_demos
+    from hgdagger.scene import SceneConfig, get_task
+    from hgdagger.store import Dataset
+
+    get_task(task)
+    h, w = _image_size(image_size)
+    config = SceneConfig(task=task, image_height=h, image_width=w)
+    path = dataset_path(dataset)
+    if (path / "dataset.json").exists():
+        ds = Dataset.open(path)
+        if 0 in ds.rounds() and ds.info(0).status == "sealed":
+            raise UsageError(f"round 0 of {path} is sealed; record demonstrations into a new --dataset.")
+    with Progress(disable=as_json) as bar:
+        job = bar.add_task(f"demos -> {path}", total=episodes)
+        rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job))
+    result = {"dataset": str(path), "round": 0, "episodes": len(rows),
+              "frames": int(sum(r["human_steps"] for r in rows)),
+              "success_rate": sum(r["success"] for r in rows) / len(rows)}
+    _emit(result, as_json, lambda r: print(f"recorded {r['episodes']} expert episodes ({r['frames']} frames, "
+                                           f"{r['success_rate']:.0%} folded) into round 0 of {r['dataset']}"))
+
+
+dataset_app = typer.Typer(help="Inspect and check datasets.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+
+
+@dataset_app.command("info")
+def dataset_info(
+    dataset: Annotated[str, typer.Argument(help="Dataset name (under datasets/) or path.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """List the rounds: status, frames, segments, episodes, collecting policy, content hash."""
+    from dataclasses import asdict
+
+    from hgdagger.store import Dataset
+
+    ds = Dataset.open(dataset_path(dataset))
+    rounds = [asdict(ds.info(n)) for n in ds.rounds()]
+    s = ds.schema
+    result = {"dataset": str(ds.path), "fps": s.fps, "cameras": list(s.cameras), "image_size": list(s.image_size),
+              "tasks": list(s.tasks), "rounds": rounds,
+              "frames": sum(r["frames"] for r in rounds), "episodes": sum(r["episodes"] for r in rounds)}
+
+    def render(r: dict) -> None:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"{r['dataset']}  ({r['fps']:g} fps, {', '.join(r['cameras'])}, "
+                            f"{r['image_size'][0]}x{r['image_size'][1]})")
+        for col in ("round", "status", "frames", "segments", "episodes", "policy", "hash"):
+            table.add_column(col)
+        for x in r["rounds"]:
+            table.add_row(str(x["number"]), x["status"], str(x["frames"]), str(x["segments"]), str(x["episodes"]),
+                          x["policy"], (x["hash"] or "")[:12])
+        Console().print(table)
+
+    _emit(result, as_json, render)
+
+
+@dataset_app.command("verify")
+def dataset_verify(
+    dataset: Annotated[str, typer.Argument(help="Dataset name (under datasets/) or path.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
+) -> None:
+    """Check counts, commits, every chunk and the sealed rounds' hashes; exit 2 on the first problem."""
+    from hgdagger.store import Dataset
+    from hgdagger.store.verify import verify
+
+    report = verify(Dataset.open(dataset_path(dataset)))
+    if as_json:
+        print(json.dumps(report, indent=2))
+    if not report["ok"]:
+        more = f" (and {len(report['problems']) - 1} more)" if len(report["problems"]) > 1 else ""
+        raise UsageError(f"{report['dataset']}: {report['problems'][0]}{more}")
+    if not as_json:
+        print(f"{report['dataset']}: ok ({len(report['rounds'])} rounds verified)")
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Address to listen on; only 127.0.0.1 is private.")] = "127.0.0.1",

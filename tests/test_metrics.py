@@ -1,6 +1,5 @@
 """The fold success metric on known folded and unfolded cloth states (plain arrays, no simulator)."""
 
-import numpy as np
 import pytest
 
 from hgdagger.scene import get_task

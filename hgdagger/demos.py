@@ -1,0 +1,45 @@
+"""`hgdagger demos`: the scripted expert's episodes recorded as round 0 (every step is expert-controlled)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+from hgdagger.experts import FoldingExpert
+from hgdagger.scene import STATE_NAMES, FoldingScene, SceneConfig
+from hgdagger.store import Dataset, Recorder, Schema
+
+
+def schema_for(config: SceneConfig) -> Schema:
+    return Schema(fps=config.control_hz, cameras=tuple(config.cameras),
+                  image_size=(config.image_height, config.image_width), state_names=STATE_NAMES,
+                  action_names=STATE_NAMES)
+
+
+def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, round_number: int = 0,
+                 progress: Callable[[dict], None] | None = None) -> list[dict]:
+    """Record `episodes` expert episodes (seeds seed, seed+1, ...) into round `round_number` of `path`."""
+    dataset = Dataset.open_or_create(path, schema_for(config))
+    scene = FoldingScene(config)
+    expert = FoldingExpert(scene_config=config)
+    rows = []
+    try:
+        with Recorder(dataset, round_number, policy="expert") as rec:
+            for i in range(episodes):
+                scene.reset(seed + i)
+                expert.reset(scene)
+                rec.begin_episode(seed + i, scene.task.instruction)
+                while True:
+                    obs = scene.observe()
+                    action = expert.action(scene)
+                    rec.add_step(obs, action, gate=True)
+                    info = scene.step(action)
+                    if info.done:
+                        break
+                success = info.outcome.success and info.failure is None
+                rows.append(rec.end_episode(success, info.t if success else scene.task.time_limit))
+                if progress is not None:
+                    progress(rows[-1])
+    finally:
+        scene.close()
+    return rows

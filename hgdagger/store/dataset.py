@@ -1,0 +1,167 @@
+"""A versioned dataset of gated segments: rounds that are open or sealed, a schema, a manifest.
+
+```
+datasets/<name>/
+  dataset.json        Schema: format version, fps, cameras, image size, state/action names, tasks
+  manifest.json       per round: status open|sealed, counts, content hash (sealed), collecting policy
+  rounds/round_000/   round 0 = demonstrations; rounds >= 1 hold intervention segments (see rounds.py)
+```
+
+Sealing records the round's content hash (sha256 over its committed arrays, decompressed, in a fixed order);
+a sealed round refuses writes and `verify` recomputes the hash. The schema is checked on every open.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.store.rounds import EPISODE_FIELDS, RoundReader, RoundWriter, create_round, read_commit
+from hgdagger.store.schema import Schema, read_json, write_json
+
+HASH_BLOCK = 256  # frames per read while hashing
+
+
+def round_name(n: int) -> str:
+    return f"round_{n:03d}"
+
+
+@dataclass(frozen=True)
+class RoundInfo:
+    number: int
+    status: str
+    frames: int
+    segments: int
+    episodes: int
+    policy: str
+    hash: str | None
+
+
+class Dataset:
+    """Open with `Dataset.open(path)` or make with `Dataset.create(path, schema)`; never both in one call."""
+
+    def __init__(self, path: Path, schema: Schema, manifest: dict) -> None:
+        self.path, self.schema, self.manifest = path, schema, manifest
+
+    # -- construction --------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: Path | str, schema: Schema) -> Dataset:
+        path = Path(path)
+        if (path / "dataset.json").exists():
+            raise UsageError(f"a dataset already exists at {path}; open it, or pick another --dataset.")
+        (path / "rounds").mkdir(parents=True, exist_ok=True)
+        write_json(path / "dataset.json", schema.to_json())
+        manifest: dict = {"rounds": {}}
+        write_json(path / "manifest.json", manifest)
+        return cls(path, schema, manifest)
+
+    @classmethod
+    def open(cls, path: Path | str, expect: Schema | None = None) -> Dataset:
+        """Open an existing dataset; with `expect`, refuse one whose schema differs."""
+        path = Path(path)
+        if not path.is_dir():
+            raise UsageError(f"no dataset at {path}; create one with `hgdagger demos --dataset {path}`.")
+        schema = Schema.from_json(read_json(path / "dataset.json", "dataset description"), path / "dataset.json")
+        if expect is not None:
+            schema.check_compatible(expect, path)
+        manifest = read_json(path / "manifest.json", "manifest")
+        if not isinstance(manifest.get("rounds"), dict):
+            raise UsageError(f"manifest {path / 'manifest.json'} is malformed; restore it from a backup.")
+        return cls(path, schema, manifest)
+
+    @classmethod
+    def open_or_create(cls, path: Path | str, schema: Schema) -> Dataset:
+        path = Path(path)
+        return cls.open(path, expect=schema) if (path / "dataset.json").exists() else cls.create(path, schema)
+
+    # -- rounds --------------------------------------------------------------------------------------------
+    def rounds(self) -> list[int]:
+        return sorted(int(k) for k in self.manifest["rounds"])
+
+    def round_path(self, n: int) -> Path:
+        return self.path / "rounds" / round_name(n)
+
+    def _entry(self, n: int) -> dict:
+        entry = self.manifest["rounds"].get(str(n))
+        if entry is None:
+            have = ", ".join(map(str, self.rounds())) or "none yet"
+            raise UsageError(f"round {n} does not exist in {self.path} (rounds: {have}).")
+        return entry
+
+    def add_task(self, instruction: str) -> int:
+        """Index of `instruction` in the schema's task list, adding it if new."""
+        if instruction in self.schema.tasks:
+            return self.schema.tasks.index(instruction)
+        from dataclasses import replace
+
+        self.schema = replace(self.schema, tasks=(*self.schema.tasks, instruction))
+        write_json(self.path / "dataset.json", self.schema.to_json())
+        return len(self.schema.tasks) - 1
+
+    def writer(self, n: int, policy: str) -> RoundWriter:
+        """A writer for round `n`, creating it if new; a sealed round refuses."""
+        entry = self.manifest["rounds"].get(str(n))
+        if entry is not None and entry["status"] == "sealed":
+            raise UsageError(f"round {n} of {self.path} is sealed and cannot take more data; collect into "
+                             f"round {max(self.rounds()) + 1}.")
+        path = self.round_path(n)
+        if entry is None:
+            if path.exists():
+                raise UsageError(f"{path} exists but the manifest does not list it; move it away first.")
+            create_round(path, self.schema)
+            self.manifest["rounds"][str(n)] = {"status": "open", "policy": policy, "created": time.time()}
+            write_json(self.path / "manifest.json", self.manifest)
+        return RoundWriter(path, self.schema)
+
+    def reader(self, n: int) -> RoundReader:
+        self._entry(n)
+        return RoundReader(self.round_path(n), self.schema)
+
+    def info(self, n: int) -> RoundInfo:
+        entry = self._entry(n)
+        c = read_commit(self.round_path(n))
+        return RoundInfo(n, entry["status"], c.frames, c.segments, c.episodes, entry.get("policy", ""),
+                         entry.get("hash"))
+
+    def content_hash(self, n: int) -> str:
+        """sha256 of round n's committed content (decompressed arrays in a fixed order, with their shapes)."""
+        r = self.reader(n)
+        h = hashlib.sha256()
+        for name in sorted(r.data):
+            h.update(name.encode())
+            for start in range(0, r.frames, HASH_BLOCK):
+                block = r.read(name, start, start + HASH_BLOCK)
+                h.update(np.ascontiguousarray(block).tobytes())
+        h.update(r.segment_ends().tobytes())
+        h.update(r.segments().tobytes())
+        for name, values in r.episodes().items():
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(values).tobytes())
+        return h.hexdigest()
+
+    def seal(self, n: int) -> str:
+        """Seal round n (idempotent): record its hash and counts; afterwards it refuses writes."""
+        entry = self._entry(n)
+        if entry["status"] == "sealed":
+            return entry["hash"]
+        writer = RoundWriter(self.round_path(n), self.schema)  # takes the lock: no writer may be active
+        try:
+            c = writer.commit_state
+            digest = self.content_hash(n)
+            entry.update(status="sealed", hash=digest, frames=c.frames, segments=c.segments, episodes=c.episodes,
+                         sealed=time.time())
+            write_json(self.path / "manifest.json", self.manifest)
+        finally:
+            writer.close()
+        return digest
+
+    def episode_table(self, n: int) -> dict[str, np.ndarray]:
+        return self.reader(n).episodes()
+
+
+__all__ = ["Dataset", "RoundInfo", "EPISODE_FIELDS", "round_name"]

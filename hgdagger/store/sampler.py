@@ -1,0 +1,92 @@
+"""Training samples: (observation at t, action chunk a[t:t+H], padding mask), never crossing a segment end.
+
+States, actions and the segment index of every committed frame of the chosen rounds are held in memory
+(14 floats each); images are read from zarr on demand, IMAGE_CHUNK frames per decompression. Per-round
+weights scale how often a round's frames are drawn (e.g. to up-weight intervention rounds).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.store.dataset import Dataset
+
+
+@dataclass(frozen=True)
+class Batch:
+    """images: camera -> (B, H, W, 3) uint8; state (B, 14); actions (B, horizon, 14); mask (B, horizon) bool
+    (False where the chunk ran past its segment's end and was padded with the segment's last action);
+    round (B,) and frame (B,) say where each sample came from."""
+
+    images: dict[str, np.ndarray]
+    state: np.ndarray
+    actions: np.ndarray
+    mask: np.ndarray
+    round: np.ndarray
+    frame: np.ndarray
+
+
+class ChunkSampler:
+    def __init__(self, dataset: Dataset, rounds: list[int], horizon: int,
+                 weights: dict[int, float] | None = None, seed: int = 0) -> None:
+        if horizon < 1:
+            raise UsageError("the action horizon must be at least 1.")
+        self.horizon, self.rng = horizon, np.random.default_rng(seed)
+        self.readers = {n: dataset.reader(n) for n in rounds}
+        self.cameras = dataset.schema.cameras
+        self.state, self.action, self.seg_end = {}, {}, {}
+        probs, index = [], []
+        for n, r in self.readers.items():
+            if r.frames == 0:
+                continue
+            self.state[n] = r.read("observation.state")
+            self.action[n] = r.read("action")
+            ends = r.segment_ends()
+            # For every frame, the end (exclusive) of the segment it belongs to.
+            self.seg_end[n] = np.repeat(ends, np.diff(np.concatenate([[0], ends])))
+            w = 1.0 if weights is None else float(weights.get(n, 1.0))
+            if w < 0:
+                raise UsageError(f"round weight {w} for round {n} is negative.")
+            index.append(np.stack([np.full(r.frames, n), np.arange(r.frames)], axis=1))
+            probs.append(np.full(r.frames, w))
+        if not index:
+            raise UsageError(f"rounds {rounds} hold no frames to train on; record demonstrations first.")
+        self.index = np.concatenate(index)
+        p = np.concatenate(probs)
+        if p.sum() <= 0:
+            raise UsageError("all round weights are zero.")
+        self.p = p / p.sum()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def chunk(self, n: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(horizon, 14) actions from frame t of round n and their mask, padded at the segment's end."""
+        end = int(self.seg_end[n][t])
+        steps = np.arange(t, t + self.horizon)
+        mask = steps < end
+        return self.action[n][np.minimum(steps, end - 1)], mask
+
+    def get(self, pairs: np.ndarray, images: bool = True) -> Batch:
+        """The samples at (round, frame) `pairs` (B, 2)."""
+        chunks = [self.chunk(int(n), int(t)) for n, t in pairs]
+        imgs: dict[str, np.ndarray] = {}
+        if images:
+            for cam in self.cameras:
+                imgs[cam] = np.stack([self.readers[int(n)].data[f"observation.images.{cam}"][int(t)]
+                                      for n, t in pairs])
+        return Batch(
+            images=imgs,
+            state=np.stack([self.state[int(n)][int(t)] for n, t in pairs]),
+            actions=np.stack([c[0] for c in chunks]),
+            mask=np.stack([c[1] for c in chunks]),
+            round=pairs[:, 0].copy(),
+            frame=pairs[:, 1].copy(),
+        )
+
+    def sample(self, batch_size: int, images: bool = True) -> Batch:
+        picks = self.rng.choice(len(self.index), size=batch_size, p=self.p)
+        return self.get(self.index[picks], images=images)
