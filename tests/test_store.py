@@ -48,7 +48,7 @@ def test_only_gated_steps_become_frames_and_segments_split_at_release(ds):
     r = ds.reader(1)
     assert r.frames == sum(gates) + 2
     # Segments: (episode, start step, length); a release always ends one, even when re-taken next step.
-    assert r.segments().tolist() == [[0, 2, 3], [0, 6, 2], [0, 10, 1], [2, 0, 2]]
+    assert r.segments()[:, :3].tolist() == [[0, 2, 3], [0, 6, 2], [0, 10, 1], [2, 0, 2]]
     assert r.segment_ends().tolist() == [3, 5, 6, 8]
     expected_steps = [t for t, g in enumerate(gates) if g] + [0, 1]
     assert r.read("frame_index").tolist() == expected_steps
@@ -157,12 +157,13 @@ def _check_frames(ds: Dataset, n: int) -> None:
     from store_child import frame_value
 
     r = ds.reader(n)
-    seeds = r.episodes()["seed"]
-    ep, step = r.read("episode_index"), r.read("frame_index")
-    values = np.array([frame_value(int(seeds[e]), int(s)) for e, s in zip(ep, step, strict=True)])
+    segs = r.segments()
+    seed = np.repeat(segs[:, 3], segs[:, 2])  # per frame, from its segment (rows may not exist yet)
+    step = r.read("frame_index")
+    values = np.array([frame_value(int(e), int(s)) for e, s in zip(seed, step, strict=True)])
     assert np.array_equal(r.read("observation.state")[:, 0], values)
     assert np.array_equal(r.read("observation.images.top")[:, 5, 5, 0], values)
-    assert np.array_equal(r.read("action")[:, 0], seeds[ep])
+    assert np.array_equal(r.read("action")[:, 0], seed)
 
 
 def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
@@ -184,5 +185,7 @@ def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
         assert r.frames >= last[0] and r.commit.segments >= last[1] and r.commit.episodes >= last[2], kill
         assert verify(ds)["ok"], verify(ds)["problems"]
         _check_frames(ds, 1)
-        seed = int(r.episodes()["seed"].max()) + 1 if r.commit.episodes else seed + 1000
+        seed = int(r.segments()[:, 3].max()) + 1 if r.commit.segments else seed + 1000
     assert last[2] > 0  # the child did commit episodes between kills
+    eps = Dataset.open(path).reader(1).episodes()
+    assert not eps["complete"].all()  # some kills cut an episode short: their rows were added on reopen

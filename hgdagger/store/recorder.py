@@ -3,9 +3,9 @@
 The control thread calls `begin_episode`, `add_step(observation, action, gate)` each tick and
 `end_episode`. Only steps with gate = 1 become frames; contiguous gated steps form one segment, which is
 committed when the gate drops or the episode ends. Every episode, gated or not, gets a row in the episode
-table: written when it begins, brought up to date with every segment commit and completed at its end, so
-after a crash the row of an interrupted episode still counts exactly its committed frames (and says
-`complete = False`). Compression and writes run on a writer thread fed through a bounded queue: `add_step` only copies
+table when it ends. An episode cut short by a crash leaves committed segments without a row; the next
+writer of the round adds that row from its segments (with `complete = False`), see rounds.py.
+Compression and writes run on a writer thread fed through a bounded queue: `add_step` only copies
 the arrays and enqueues, and blocks only if the writer falls `queue_size` frames behind (measured by
 `hgdagger bench store`).
 """
@@ -69,7 +69,6 @@ class Recorder:
         task_index = self.dataset.add_task(instruction)
         self._episode = _Episode(self._next_episode, int(seed), task_index, self._frames)
         self._next_episode += 1
-        self._put(("begin", self._row(self._episode)))
         return self._episode.index
 
     def add_step(self, observation, action: np.ndarray, gate: bool) -> None:
@@ -82,7 +81,7 @@ class Recorder:
             if ep.first_takeover_step < 0:
                 ep.first_takeover_step = ep.steps
         elif ep.gate and not gate:
-            self._put(("segment", ep.index, ep.segment_start, ep.steps - ep.segment_start, self._row(ep)))
+            self._put(("segment", ep.index, ep.segment_start, ep.steps - ep.segment_start, ep.seed, ep.task_index))
         if gate:
             frame = {f"observation.images.{c}": observation.images[c] for c in self.cameras}
             frame["observation.state"] = np.asarray(observation.qpos, dtype=np.float32)
@@ -101,7 +100,7 @@ class Recorder:
         """Close the episode (and its open segment); returns its row of the episode table."""
         ep = self._require()
         if ep.gate:
-            self._put(("segment", ep.index, ep.segment_start, ep.steps - ep.segment_start, self._row(ep)))
+            self._put(("segment", ep.index, ep.segment_start, ep.steps - ep.segment_start, ep.seed, ep.task_index))
         row = self._row(ep, success=bool(success), duration=float(duration), complete=True)
         self._put(("end", row))
         self._episode = None
@@ -111,7 +110,7 @@ class Recorder:
     def _row(ep: _Episode, success: bool = False, duration: float = 0.0, complete: bool = False) -> dict:
         return {"seed": ep.seed, "task_index": ep.task_index, "steps": ep.steps, "human_steps": ep.human_steps,
                 "takeovers": ep.takeovers, "first_takeover_step": ep.first_takeover_step, "success": success,
-                "duration": duration, "start_frame": ep.start_frame, "complete": complete, "index": ep.index}
+                "duration": duration, "start_frame": ep.start_frame, "complete": complete}
 
     def flush(self) -> None:
         """Wait until everything handed over so far is written and committed."""
@@ -161,15 +160,12 @@ class Recorder:
                     buffer.append(item[1])
                     if len(buffer) >= IMAGE_CHUNK:
                         self._write(buffer)
-                elif kind == "begin":
-                    self.writer.append_episode(item[1])
                 elif kind == "segment":
                     self._write(buffer)
-                    self.writer.append_segment(*item[1:4])
-                    self.writer.update_episode(item[4]["index"], item[4])
+                    self.writer.append_segment(*item[1:])
                     self.writer.commit()
                 elif kind == "end":
-                    self.writer.update_episode(item[1]["index"], item[1])
+                    self.writer.append_episode(item[1])
                     self.writer.commit()
             except BaseException as e:  # noqa: BLE001 - reported to the control thread on its next call
                 self.error = e

@@ -5,7 +5,7 @@ rounds/round_NNN/
   zarr.json
   data/<feature>            (N, ...) frame arrays; images uint8 (N, H, W, 3), chunked by IMAGE_CHUNK frames
   meta/segment_ends         (S,) int64  cumulative frame count after each gated segment
-  meta/segments             (S, 3) int64  episode index, start step, length
+  meta/segments             (S, 5) int64  episode index, start step, length, episode seed, task index
   meta/episodes/<field>     (E,) one array per episode-table field (EPISODE_FIELDS)
   commit.json               {"frames": N, "segments": S, "episodes": E}: the commit point
 ```
@@ -14,7 +14,8 @@ Crash safety: zarr writes every chunk and metadata file atomically (temporary fi
 segment rows and episode rows are written first; `commit.json` is replaced atomically last. Readers see
 only the first N frames, S segments and E episodes it names, so a crash at any moment leaves every
 committed segment intact and no partial frame visible; a writer that reopens truncates the arrays back to
-the commit.
+the commit. An episode cut short keeps its committed segments; the next writer adds its row to the
+episode table from them (steps up to its last committed segment, success False, complete False).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ def create_round(path: Path, schema: Schema) -> None:
         group.create_array(f"data/{name}", shape=(0, *shape), chunks=chunks, dtype=dtype,
                            compressors=_compressor(image), fill_value=0)
     group.create_array("meta/segment_ends", shape=(0,), chunks=(ROW_CHUNK,), dtype="int64", fill_value=0)
-    group.create_array("meta/segments", shape=(0, 3), chunks=(ROW_CHUNK, 3), dtype="int64", fill_value=0)
+    group.create_array("meta/segments", shape=(0, 5), chunks=(ROW_CHUNK, 5), dtype="int64", fill_value=0)
     for name, dtype in EPISODE_FIELDS.items():
         group.create_array(f"meta/episodes/{name}", shape=(0,), chunks=(ROW_CHUNK,), dtype=dtype, fill_value=0)
     write_json(path / "commit.json", {"frames": 0, "segments": 0, "episodes": 0})
@@ -113,8 +114,8 @@ class RoundReader:
         return np.asarray(self.segment_ends_array[: self.commit.segments], dtype=np.int64)
 
     def segments(self) -> np.ndarray:
-        """(S, 3) episode index, start step, length."""
-        return np.asarray(self.segments_array[: self.commit.segments], dtype=np.int64).reshape(-1, 3)
+        """(S, 5) episode index, start step, length, episode seed, task index."""
+        return np.asarray(self.segments_array[: self.commit.segments], dtype=np.int64).reshape(-1, 5)
 
     def episodes(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(a[: self.commit.episodes]) for k, a in self.episode_arrays.items()}
@@ -152,6 +153,26 @@ class RoundWriter:
         self.frames = self.commit_state.frames
         self.n_segments = self.commit_state.segments
         self.n_episodes = self.commit_state.episodes
+        self._log_interrupted(reader)
+
+    def _log_interrupted(self, reader: RoundReader) -> None:
+        """Give the episode cut short by a crash (committed segments, no row) its row, and commit it."""
+        segs = reader.segments()
+        orphans = segs[segs[:, 0] >= self.n_episodes]
+        if not len(orphans):
+            return
+        ends = reader.segment_ends()
+        for e in np.unique(orphans[:, 0]):
+            mine = orphans[orphans[:, 0] == e]
+            first = int(np.flatnonzero(segs[:, 0] == e)[0])
+            steps = int(mine[-1, 1] + mine[-1, 2])
+            self.append_episode({
+                "seed": int(mine[0, 3]), "task_index": int(mine[0, 4]), "steps": steps,
+                "human_steps": int(mine[:, 2].sum()), "takeovers": len(mine), "first_takeover_step": int(mine[0, 1]),
+                "success": False, "duration": steps / self.schema.fps,
+                "start_frame": int(ends[first] - mine[0, 2]), "complete": False,
+            })
+        self.commit()
 
     def _truncate(self) -> None:
         c = self.commit_state
@@ -172,8 +193,8 @@ class RoundWriter:
             arr.append(np.asarray(batch[name], dtype=arr.dtype).reshape(n, *arr.shape[1:]), axis=0)
         self.frames += n
 
-    def append_segment(self, episode: int, start_step: int, length: int) -> None:
-        self.segments.append(np.array([[episode, start_step, length]], dtype=np.int64), axis=0)
+    def append_segment(self, episode: int, start_step: int, length: int, seed: int, task_index: int) -> None:
+        self.segments.append(np.array([[episode, start_step, length, seed, task_index]], dtype=np.int64), axis=0)
         self.segment_ends.append(np.array([self.frames], dtype=np.int64), axis=0)
         self.n_segments += 1
 
@@ -181,11 +202,6 @@ class RoundWriter:
         for name, arr in self.episodes.items():
             arr.append(np.array([row[name]], dtype=arr.dtype), axis=0)
         self.n_episodes += 1
-
-    def update_episode(self, index: int, row: dict[str, float | int | bool]) -> None:
-        """Overwrite episode `index`'s row (each chunk is rewritten atomically)."""
-        for name, arr in self.episodes.items():
-            arr[index] = np.array(row[name], dtype=arr.dtype)
 
     def commit(self) -> Commit:
         """Make everything appended so far durable (the single atomic step)."""

@@ -19,7 +19,9 @@ def _check_round(ds: Dataset, n: int) -> list[str]:
         problems.append(f"round {n}: segment ends {ends[-3:].tolist()} do not end at the {r.frames} committed frames")
     if len(segs) and not np.array_equal(np.diff(np.concatenate([[0], ends])), segs[:, 2]):
         problems.append(f"round {n}: segment lengths disagree with segment ends")
-    if int(eps["human_steps"].sum()) != r.frames:
+    # Segments of an episode cut short by a crash have no row until the round's next writer adds it.
+    interrupted = int(segs[segs[:, 0] >= len(eps["seed"]), 2].sum()) if len(segs) else 0
+    if int(eps["human_steps"].sum()) + interrupted != r.frames:
         problems.append(f"round {n}: episodes log {int(eps['human_steps'].sum())} human steps but the round "
                         f"holds {r.frames} frames")
     for e, human in enumerate(eps["human_steps"]):
