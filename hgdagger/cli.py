@@ -179,6 +179,55 @@ def dataset_verify(
         print(f"{report['dataset']}: ok ({len(report['rounds'])} rounds verified)")
 
 
+export_app = typer.Typer(help="Write a dataset in another format.", no_args_is_help=True)
+import_app = typer.Typer(help="Bring a dataset in from another format.", no_args_is_help=True)
+app.add_typer(export_app, name="export")
+app.add_typer(import_app, name="import")
+
+
+@export_app.command("lerobot")
+def export_lerobot(
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")],
+    out: Annotated[Path, typer.Option(help="New folder for the LeRobotDataset v3.")],
+    rounds: Annotated[str | None, typer.Option(help="Comma-separated rounds (default: all).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Export as a LeRobotDataset v3: one LeRobot episode per gated segment, with an `intervention` flag."""
+    from rich.progress import Progress
+
+    from hgdagger.store import Dataset
+    from hgdagger.store.lerobot_io import export_lerobot as run
+
+    ds = Dataset.open(dataset_path(dataset))
+    chosen = ds.rounds() if rounds is None else [int(x) for x in rounds.split(",")]
+    for n in chosen:
+        ds.info(n)  # unknown rounds are refused before anything is written
+    total = sum(ds.info(n).frames for n in chosen)
+    with Progress(disable=as_json, transient=True) as bar:
+        job = bar.add_task(f"export -> {out}", total=total)
+        result = run(ds, out, chosen, progress=lambda k: bar.advance(job, k))
+    _emit(result, as_json, lambda r: print(f"wrote {r['episodes']} LeRobot episodes ({r['frames']} frames) "
+                                           f"to {r['out']}"))
+
+
+@import_app.command("lerobot")
+def import_lerobot(
+    repo: Annotated[Path, typer.Option(help="Folder of a local LeRobotDataset (ALOHA layout).")],
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Make a LeRobot ALOHA dataset (14-dim state and action) the round-0 demonstrations of a dataset."""
+    from rich.progress import Progress
+
+    from hgdagger.store.lerobot_io import import_lerobot as run
+
+    with Progress(disable=as_json, transient=True) as bar:
+        job = bar.add_task(f"import {repo}", total=None)
+        result = run(repo, dataset_path(dataset), progress=lambda k: bar.advance(job, k))
+    _emit(result, as_json, lambda r: print(f"imported {r['episodes']} episodes ({r['frames']} frames) as round 0 "
+                                           f"of {r['dataset']}"))
+
+
 @app.command()
 def serve(
     host: Annotated[str, typer.Option(help="Address to listen on; only 127.0.0.1 is private.")] = "127.0.0.1",
