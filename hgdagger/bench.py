@@ -104,7 +104,100 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
     }
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim}
+def _scene_images(config: SceneConfig, count: int) -> list[dict[str, np.ndarray]]:
+    """Real camera frames from an expert fold (noise would not compress like the images we store)."""
+    scene, expert = FoldingScene(config), FoldingExpert(scene_config=config)
+    scene.reset(0)
+    expert.reset(scene)
+    frames = []
+    try:
+        while len(frames) < count:
+            frames.append(scene.observe().images)
+            if scene.step(expert.action(scene)).done:
+                scene.reset(len(frames))
+                expert.reset(scene)
+    finally:
+        scene.close()
+    return frames
+
+
+def bench_store(seconds: float = 6.0) -> dict:
+    """Recorder write throughput with three 240x320 views, the control loop's stall at 50 Hz, and sampler
+    random access against reading the same frames back through LeRobot (its export of the dataset)."""
+    import tempfile
+    from pathlib import Path
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from hgdagger.demos import schema_for
+    from hgdagger.scene.observation import Observation
+    from hgdagger.store import Dataset, Recorder
+    from hgdagger.store.lerobot_io import export_lerobot
+    from hgdagger.store.sampler import ChunkSampler
+
+    config = SceneConfig()
+    hz = config.control_hz
+    images = _scene_images(config, 100)
+    action = np.zeros(14)
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = Dataset.create(Path(tmp) / "bench", schema_for(config))
+        # 1. Throughput: frames handed over as fast as the writer takes them, one long segment.
+        n = int(seconds * hz * 2)
+        start = time.perf_counter()
+        with Recorder(ds, 0, policy="bench") as rec:
+            rec.begin_episode(0, "fold the towel in half")
+            for t in range(n):
+                rec.add_step(Observation(images[t % len(images)], action, "", t / hz), action, gate=True)
+            rec.end_episode(True, n / hz)
+        write_fps = n / (time.perf_counter() - start)
+        # 2. Stall: a paced 50 Hz loop, gated half of the time in segments of 1 s.
+        ticks = int(seconds * hz)
+        with Recorder(ds, 1, policy="bench") as rec:
+            rec.begin_episode(1, "fold the towel in half")
+            next_tick = time.perf_counter()
+            for t in range(ticks):
+                gate = (t // int(hz)) % 2 == 0
+                rec.add_step(Observation(images[t % len(images)], action, "", t / hz), action, gate=gate)
+                next_tick += 1 / hz
+                time.sleep(max(0.0, next_tick - time.perf_counter()))
+            rec.end_episode(True, ticks / hz)
+        stalls_ms = np.array(rec.stats.stalls) * 1000
+        # 3. Random access: our sampler against LeRobot reading its export of round 1.
+        out = Path(tmp) / "lerobot"
+        export_lerobot(ds, out, rounds=[1])
+        sampler = ChunkSampler(ds, [1], horizon=50, seed=0)
+        picks = np.random.default_rng(0).integers(0, len(sampler), 200)
+        start = time.perf_counter()
+        for i in range(0, len(picks), 8):
+            sampler.get(sampler.index[picks[i:i + 8]])
+        ours = len(picks) / (time.perf_counter() - start)
+        lr = LeRobotDataset("local/bench", root=out, video_backend="pyav",
+                            delta_timestamps={"action": [k / hz for k in range(50)]})
+        start = time.perf_counter()
+        for p in picks[:60]:
+            lr[int(p)]
+        theirs = 60 / (time.perf_counter() - start)
+    return {
+        "benchmark": "store",
+        "views": list(config.cameras),
+        "image_size": [config.image_height, config.image_width],
+        "write_fps": write_fps,
+        "write_goal_fps": 5 * hz,
+        "write_ratio_to_control_rate": write_fps / hz,
+        "stall_ms_p50": float(np.percentile(stalls_ms, 50)),
+        "stall_ms_p99": float(np.percentile(stalls_ms, 99)),
+        "stall_ms_max": float(stalls_ms.max()),
+        "stall_goal_ms_p99": 2.0,
+        "sampler_samples_per_s": ours,
+        "lerobot_samples_per_s": theirs,
+        "sampler_ratio": ours / theirs,
+        "sampler_goal_ratio": 5.0,
+        "peak_memory_mb": peak_memory_mb(),
+        "machine": machine(),
+    }
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store}
 
 
 def run_benchmark(name: str, seconds: float | None = None) -> dict:

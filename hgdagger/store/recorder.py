@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hgdagger.store.dataset import Dataset
-from hgdagger.store.rounds import IMAGE_CHUNK
+from hgdagger.store.rounds import WRITE_BATCH
 
 _STOP = object()
 
@@ -158,7 +158,7 @@ class Recorder:
                 kind = item[0]
                 if kind == "frame":
                     buffer.append(item[1])
-                    if len(buffer) >= IMAGE_CHUNK:
+                    if len(buffer) >= WRITE_BATCH:
                         self._write(buffer)
                 elif kind == "segment":
                     self._write(buffer)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +33,8 @@ from zarr.codecs import BloscCodec
 from hgdagger.errors import UsageError
 from hgdagger.store.schema import Schema, read_json, write_json
 
-IMAGE_CHUNK = 8  # frames per image chunk: random access decompresses this many frames
+IMAGE_CHUNK = 4  # frames per image chunk: random access decompresses this many frames
+WRITE_BATCH = 8  # frames the recorder hands to append_frames at once (a multiple of IMAGE_CHUNK)
 ROW_CHUNK = 2048
 EPISODE_FIELDS: dict[str, str] = {
     "seed": "int64",
@@ -56,8 +58,11 @@ class Commit:
 
 
 def _compressor(image: bool) -> BloscCodec:
-    # lz4 keeps up with 50 fps of three views on one core; zstd compresses images ~20% smaller at 3x the cost.
-    return BloscCodec(cname="lz4" if image else "zstd", clevel=5, shuffle="bitshuffle" if not image else "shuffle")
+    # Images: lz4 writes and reads 2-3x faster than zstd (which compresses rendered frames 12x instead of 7x);
+    # byte shuffling does nothing for uint8. Rows: zstd with bit shuffling for float columns.
+    if image:
+        return BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")
+    return BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 
 
 def read_commit(path: Path) -> Commit:
@@ -149,6 +154,9 @@ class RoundWriter:
         self.segment_ends = self.group["meta/segment_ends"]
         self.segments = self.group["meta/segments"]
         self.episodes = {k: self.group[f"meta/episodes/{k}"] for k in EPISODE_FIELDS}
+        self._pool = ThreadPoolExecutor(max_workers=len(self.data), thread_name_prefix="hgdagger-zarr")
+        self._images = {name for name, (shape, _) in schema.features.items() if len(shape) == 3}
+        self._rows: list[dict[str, np.ndarray]] = []
         self._truncate()
         self.frames = self.commit_state.frames
         self.n_segments = self.commit_state.segments
@@ -187,11 +195,32 @@ class RoundWriter:
                 arr.resize((c.episodes,))
 
     def append_frames(self, batch: dict[str, np.ndarray]) -> None:
-        """Append a batch of frames (every feature, same length); not visible until commit()."""
+        """Append a batch of frames (every feature, same length); not visible until commit().
+
+        The arrays are appended in parallel threads: compression releases the GIL, so the cameras'
+        images compress on both cores.
+        """
         n = len(batch["action"])
-        for name, arr in self.data.items():
+
+        def append(name: str) -> None:
+            arr = self.data[name]
             arr.append(np.asarray(batch[name], dtype=arr.dtype).reshape(n, *arr.shape[1:]), axis=0)
+
+        # Images go out at once; the small per-frame columns wait (each append rewrites their tail chunk and
+        # metadata, which costs more than the rows themselves) and are written before the next commit.
+        list(self._pool.map(append, [k for k in self.data if k in self._images]))
+        self._rows.append({k: v for k, v in batch.items() if k not in self._images})
         self.frames += n
+
+    def _flush_rows(self) -> None:
+        if not self._rows:
+            return
+        for name, arr in self.data.items():
+            if name not in self._images:
+                values = np.concatenate([np.asarray(r[name], dtype=arr.dtype).reshape(-1, *arr.shape[1:])
+                                         for r in self._rows])
+                arr.append(values, axis=0)
+        self._rows.clear()
 
     def append_segment(self, episode: int, start_step: int, length: int, seed: int, task_index: int) -> None:
         self.segments.append(np.array([[episode, start_step, length, seed, task_index]], dtype=np.int64), axis=0)
@@ -205,11 +234,13 @@ class RoundWriter:
 
     def commit(self) -> Commit:
         """Make everything appended so far durable (the single atomic step)."""
+        self._flush_rows()
         c = Commit(self.frames, self.n_segments, self.n_episodes)
         write_json(self.path / "commit.json", {"frames": c.frames, "segments": c.segments, "episodes": c.episodes})
         self.commit_state = c
         return c
 
     def close(self) -> None:
+        self._pool.shutdown()
         fcntl.flock(self._lock, fcntl.LOCK_UN)
         self._lock.close()

@@ -1,12 +1,13 @@
 """Training samples: (observation at t, action chunk a[t:t+H], padding mask), never crossing a segment end.
 
 States, actions and the segment index of every committed frame of the chosen rounds are held in memory
-(14 floats each); images are read from zarr on demand, IMAGE_CHUNK frames per decompression. Per-round
+(14 floats each); images are read from zarr on demand (IMAGE_CHUNK frames per decompression, in threads). Per-round
 weights scale how often a round's frames are drawn (e.g. to up-weight intervention rounds).
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,7 @@ class ChunkSampler:
         if horizon < 1:
             raise UsageError("the action horizon must be at least 1.")
         self.horizon, self.rng = horizon, np.random.default_rng(seed)
+        self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="hgdagger-sampler")
         self.readers = {n: dataset.reader(n) for n in rounds}
         self.cameras = dataset.schema.cameras
         self.state, self.action, self.seg_end = {}, {}, {}
@@ -75,9 +77,11 @@ class ChunkSampler:
         chunks = [self.chunk(int(n), int(t)) for n, t in pairs]
         imgs: dict[str, np.ndarray] = {}
         if images:
-            for cam in self.cameras:
-                imgs[cam] = np.stack([self.readers[int(n)].data[f"observation.images.{cam}"][int(t)]
-                                      for n, t in pairs])
+            # One read per (camera, sample), in parallel: decompression releases the GIL.
+            jobs = [(cam, int(n), int(t)) for cam in self.cameras for n, t in pairs]
+            frames = list(self._pool.map(lambda j: self.readers[j[1]].data[f"observation.images.{j[0]}"][j[2]], jobs))
+            for k, cam in enumerate(self.cameras):
+                imgs[cam] = np.stack(frames[k * len(pairs):(k + 1) * len(pairs)])
         return Batch(
             images=imgs,
             state=np.stack([self.state[int(n)][int(t)] for n, t in pairs]),
