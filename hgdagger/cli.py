@@ -96,6 +96,7 @@ def demos(
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    rerun: Annotated[Path | None, typer.Option(help="Also write one rerun .rrd per episode into this folder.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Record the scripted expert's episodes as round 0 (demonstrations) of a dataset."""
@@ -115,7 +116,7 @@ def demos(
             raise UsageError(f"round 0 of {path} is sealed; record demonstrations into a new --dataset.")
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"demos -> {path}", total=episodes)
-        rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job))
+        rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job), rerun=rerun)
     result = {"dataset": str(path), "round": 0, "episodes": len(rows),
               "frames": int(sum(r["human_steps"] for r in rows)),
               "success_rate": sum(r["success"] for r in rows) / len(rows)}

@@ -8,6 +8,7 @@ from pathlib import Path
 from hgdagger.experts import FoldingExpert
 from hgdagger.scene import STATE_NAMES, FoldingScene, SceneConfig
 from hgdagger.store import Dataset, Recorder, Schema
+from hgdagger.store.rerun_log import EpisodeRerun
 
 
 def schema_for(config: SceneConfig) -> Schema:
@@ -17,8 +18,9 @@ def schema_for(config: SceneConfig) -> Schema:
 
 
 def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, round_number: int = 0,
-                 progress: Callable[[dict], None] | None = None) -> list[dict]:
-    """Record `episodes` expert episodes (seeds seed, seed+1, ...) into round `round_number` of `path`."""
+                 progress: Callable[[dict], None] | None = None, rerun: Path | None = None) -> list[dict]:
+    """Record `episodes` expert episodes (seeds seed, seed+1, ...) into round `round_number` of `path`;
+    with `rerun`, also one .rrd per episode in that folder."""
     dataset = Dataset.open_or_create(path, schema_for(config))
     scene = FoldingScene(config)
     expert = FoldingExpert(scene_config=config)
@@ -28,14 +30,22 @@ def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, roun
             for i in range(episodes):
                 scene.reset(seed + i)
                 expert.reset(scene)
-                rec.begin_episode(seed + i, scene.task.instruction)
+                index = rec.begin_episode(seed + i, scene.task.instruction)
+                log = None
+                if rerun is not None:
+                    log = EpisodeRerun(rerun / f"round_{round_number:03d}_episode_{index:05d}.rrd",
+                                       scene.cloth_faces(), config.cameras)
                 while True:
                     obs = scene.observe()
                     action = expert.action(scene)
                     rec.add_step(obs, action, gate=True)
+                    if log is not None:
+                        log.step(scene.steps, obs.t, obs.images, obs.qpos, scene.cloth(), True, action, None)
                     info = scene.step(action)
                     if info.done:
                         break
+                if log is not None:
+                    log.close()
                 success = info.outcome.success and info.failure is None
                 rows.append(rec.end_episode(success, info.t if success else scene.task.time_limit))
                 if progress is not None:

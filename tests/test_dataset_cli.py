@@ -125,3 +125,18 @@ def test_sealed_round_refuses_more_demos(demos, tmp_path):
     assert snapshot(copy) == before
     r = hgdagger("dataset", "verify", str(copy), "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["ok"]
+
+
+def test_demos_write_one_rerun_recording_per_episode_with_every_step(tmp_path):
+    import rerun.dataframe as rd
+
+    r = hgdagger("demos", "--episodes", "1", "--dataset", str(tmp_path / "ds"), "--seed", "5001",
+                 "--image-size", "48x64", "--rerun", str(tmp_path / "rrd"), "--json")
+    assert r.returncode == 0, r.stderr
+    files = sorted((tmp_path / "rrd").glob("*.rrd"))
+    assert [f.name for f in files] == ["round_000_episode_00000.rrd"]
+    recording = rd.load_recording(str(files[0]))
+    steps = Dataset.open(tmp_path / "ds").info(0).frames  # demonstrations: every step is a frame
+    for entity in ("/gate", "/action/operator", "/cameras/top", "/world/cloth"):
+        table = recording.view(index="step", contents=entity).select().read_all()
+        assert table.num_rows == steps, entity

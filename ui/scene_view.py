@@ -18,9 +18,8 @@ class SceneView:
         self.model = scene.model
         self.mirror = ViserMujocoScene(server, scene.model, num_envs=1)
         self.mirror.camera_tracking_enabled = False
-        m = scene.model
-        faces = m.flex_elem[m.flex_elemdataadr[0]: m.flex_elemdataadr[0] + 3 * m.flex_elemnum[0]].reshape(-1, 3)
-        rgba = (np.asarray(m.flex_rgba[0][:3]) * 255).astype(np.uint8)
+        faces = scene.cloth_faces()
+        rgba = (np.asarray(scene.model.flex_rgba[0][:3]) * 255).astype(np.uint8)
         self.cloth = server.scene.add_mesh_simple(
             "/cloth", scene.data.flexvert_xpos.astype(np.float32), faces.astype(np.uint32),
             color=tuple(int(c) for c in rgba), side="double", flat_shading=False,

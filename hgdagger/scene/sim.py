@@ -212,6 +212,12 @@ class FoldingScene:
         """The cloth vertex `arm` holds, or None."""
         return self._require().grasp.held(arm)
 
+    def cloth_faces(self) -> np.ndarray:
+        """(F, 3) vertex indices of the cloth's triangles."""
+        m = self.model
+        start = m.flex_elemdataadr[0]
+        return m.flex_elem[start: start + 3 * m.flex_elemnum[0]].reshape(-1, 3).copy()
+
     def pinch(self, arm: str) -> np.ndarray:
         """(3,) world position of the point between `arm`'s fingertips."""
         c = self._require()
