@@ -167,11 +167,13 @@ def _check_frames(ds: Dataset, n: int) -> None:
 
 
 def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
+    """HGDAGGER_KILLS=50 runs the long version reported in docs/benchmarks.md."""
     path = tmp_path / "crash"
     rng = np.random.default_rng(42)
     env = {**os.environ, "PYTHONPATH": f"{HERE}:{os.environ.get('PYTHONPATH', '')}"}
     seed, last = 0, (0, 0, 0)
-    for kill in range(12):
+    kills = int(os.environ.get("HGDAGGER_KILLS", "12"))
+    for kill in range(kills):
         child = subprocess.Popen([sys.executable, str(HERE / "store_child.py"), str(path), "1", str(seed)],
                                  stdout=subprocess.PIPE, text=True, env=env)
         time.sleep(float(rng.uniform(1.5, 3.0)))  # includes interpreter start-up: kills land anywhere
@@ -189,3 +191,5 @@ def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
     assert last[2] > 0  # the child did commit episodes between kills
     eps = Dataset.open(path).reader(1).episodes()
     assert not eps["complete"].all()  # some kills cut an episode short: their rows were added on reopen
+    print(f"{kills} kills: {r.frames} frames, {r.commit.segments} segments, {len(eps['seed'])} episodes "
+          f"({int((~eps['complete']).sum())} cut short) all verified")
