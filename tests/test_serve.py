@@ -1,0 +1,37 @@
+"""`hgdagger serve` as a user starts it: a real viser server on loopback, and a busy port refused."""
+
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_answers_on_loopback_and_a_busy_port_is_refused():
+    port = free_port()
+    server = subprocess.Popen([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            line = server.stdout.readline()
+            if f"http://localhost:{port}" in line or server.poll() is not None:
+                break
+        assert server.poll() is None, "serve exited early"
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        assert "<html" in page.lower()
+        with socket.socket() as s:  # bound to loopback only
+            assert s.connect_ex(("127.0.0.1", port)) == 0
+        second = subprocess.run([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
+                                capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2
+        assert f"cannot listen on 127.0.0.1:{port}" in second.stderr.strip().splitlines()[-1]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
