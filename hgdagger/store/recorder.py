@@ -5,9 +5,10 @@ The control thread calls `begin_episode`, `add_step(observation, action, gate)` 
 committed when the gate drops or the episode ends. Every episode, gated or not, gets a row in the episode
 table when it ends. An episode cut short by a crash leaves committed segments without a row; the next
 writer of the round adds that row from its segments (with `complete = False`), see rounds.py.
-Compression and writes run on a writer thread fed through a bounded queue: `add_step` only copies
-the arrays and enqueues, and blocks only if the writer falls `queue_size` frames behind (measured by
-`hgdagger bench store`).
+Compression and writes run on a writer thread fed through a bounded queue: `add_step` only keeps
+the references and enqueues, and blocks only if the writer falls `queue_size` frames behind
+(measured by `hgdagger bench store`). The images and state handed in must not be changed afterwards
+(`FoldingScene.observe()` returns new arrays every call).
 """
 
 from __future__ import annotations
