@@ -1,0 +1,37 @@
+"""Checkpoints: `config.json` (preset, dims, normalisation stats), `model.safetensors`, `lineage.json`."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+from safetensors.torch import load_file, save_file
+
+from policy.config import BackboneConfig, PolicyConfig
+from policy.model import VLAPolicy
+
+
+def config_from_json(d: dict) -> PolicyConfig:
+    d = dict(d)
+    b = dict(d.pop("backbone"))
+    b["image_size"] = tuple(b["image_size"])
+    d["cameras"] = tuple(d["cameras"])
+    return PolicyConfig(backbone=BackboneConfig(**b), **d)
+
+
+def save_checkpoint(policy: VLAPolicy, path: Path, lineage: dict | None = None) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
+    save_file(state, str(path / "model.safetensors"))
+    stats = {k: getattr(policy, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
+    (path / "config.json").write_text(json.dumps({"policy": asdict(policy.cfg), "normalisation": stats}, indent=2))
+    if lineage is not None:
+        (path / "lineage.json").write_text(json.dumps(lineage, indent=2))
+
+
+def load_checkpoint(path: Path, device: str = "cpu") -> VLAPolicy:
+    meta = json.loads((path / "config.json").read_text())
+    policy = VLAPolicy(config_from_json(meta["policy"]))
+    policy.load_state_dict(load_file(str(path / "model.safetensors"), device=device))
+    return policy.to(device).eval()

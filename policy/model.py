@@ -1,0 +1,203 @@
+"""The VLA: a Qwen3-VL backbone and a layer-aligned, pruned action expert (paper Sec. 3.2).
+
+Shapes (B batch, V views, P prefix tokens, H horizon, A action dim, D expert width = backbone width):
+
+    images (B, V, h, w, 3) uint8 + instruction ids (B, T)
+      -> backbone (Qwen3-VL, causal)             -> per layer l: keys/values (B, kv_heads, P, head_dim)
+    state (B, S) -> linear                        -> 1 state token (B, 1, D)
+    noisy actions (B, H, A), times (B, H)         -> H action tokens (B, H, D)
+    expert layer j (a Qwen3-VL decoder layer)     attends to [prefix K/V of backbone layer aligned[j], own K/V]
+      -> final norm -> linear                     -> velocity (B, H, A)
+
+The pruned expert keeps every other layer: aligned = [0, 2, 4, ...]; the output of one retained layer goes
+straight into the next retained one. The full expert (`expert="full"`) keeps all L, for comparison.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import Qwen3VLConfig, Qwen3VLModel
+from transformers.models.qwen3_vl.modeling_qwen3_vl import (
+    Qwen3VLTextDecoderLayer,
+    Qwen3VLTextRMSNorm,
+    Qwen3VLTextRotaryEmbedding,
+    apply_rotary_pos_emb,
+)
+
+from policy.config import PolicyConfig, PolicyConfigError
+from policy.tokenizer import ByteTokenizer
+
+TEMPORAL_PATCH = 2
+MERGE = 2
+
+
+def tiny_qwen3vl_config(cfg: PolicyConfig, tok: ByteTokenizer) -> Qwen3VLConfig:
+    b = cfg.backbone
+    quarter = b.head_dim // 2
+    section = [quarter - 2 * (quarter // 3), quarter // 3, quarter // 3]  # sums to head_dim / 2
+    grid = (b.image_size[0] // b.patch_size) * (b.image_size[1] // b.patch_size)
+    return Qwen3VLConfig(
+        text_config=dict(vocab_size=tok.vocab_size, hidden_size=b.hidden_size, intermediate_size=b.intermediate_size,
+                         num_hidden_layers=b.layers, num_attention_heads=b.heads, num_key_value_heads=b.kv_heads,
+                         head_dim=b.head_dim, max_position_embeddings=4096, rms_norm_eps=1e-6,
+                         rope_scaling={"rope_type": "default", "mrope_section": section, "mrope_interleaved": True}),
+        vision_config=dict(depth=b.vision_depth, hidden_size=b.vision_hidden, intermediate_size=2 * b.vision_hidden,
+                           num_heads=2, patch_size=b.patch_size, spatial_merge_size=MERGE,
+                           temporal_patch_size=TEMPORAL_PATCH, out_hidden_size=b.hidden_size,
+                           num_position_embeddings=max(16, int(math.ceil(math.sqrt(grid))) ** 2),
+                           deepstack_visual_indexes=[b.vision_depth - 1]),
+        image_token_id=tok.image_id, video_token_id=tok.video_id, vision_start_token_id=tok.vision_start_id,
+        vision_end_token_id=tok.vision_end_id,
+    )
+
+
+def patchify(images: torch.Tensor, patch: int) -> torch.Tensor:
+    """(N, 3, h, w) floats -> (N * gh * gw, 3 * 2 * patch * patch) in Qwen-VL's patch order (2x2 merge blocks)."""
+    n, c, h, w = images.shape
+    gh, gw = h // patch, w // patch
+    x = images.unsqueeze(1).expand(n, TEMPORAL_PATCH, c, h, w)
+    x = x.reshape(n, TEMPORAL_PATCH, c, gh // MERGE, MERGE, patch, gw // MERGE, MERGE, patch)
+    x = x.permute(0, 3, 6, 4, 7, 2, 1, 5, 8)
+    return x.reshape(n * gh * gw, c * TEMPORAL_PATCH * patch * patch)
+
+
+class Prefix:
+    """The backbone's output the expert conditions on: per-layer K/V, the prefix mask, the next position."""
+
+    def __init__(self, keys: list[torch.Tensor], values: list[torch.Tensor], mask: torch.Tensor,
+                 next_position: torch.Tensor) -> None:
+        self.keys, self.values, self.mask, self.next_position = keys, values, mask, next_position
+
+
+class Backbone(nn.Module):
+    """Qwen3-VL: three views and the instruction -> prefix K/V of every layer, in one pass."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        if cfg.backbone.path is not None:
+            raise PolicyConfigError(f"preset {cfg.name!r} loads Qwen3-VL weights from {cfg.backbone.path}; loading "
+                                    "real weights is not implemented in this version, use the 'tiny' preset.")
+        self.cfg, self.tok = cfg, ByteTokenizer(max_length=cfg.max_text_tokens)
+        self.qwen_config = tiny_qwen3vl_config(cfg, self.tok)
+        self.model = Qwen3VLModel(self.qwen_config)
+        b = cfg.backbone
+        self.tokens_per_view = (b.image_size[0] // b.patch_size) * (b.image_size[1] // b.patch_size) // MERGE**2
+        self.register_buffer("pixel_mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def text_config(self):
+        return self.qwen_config.text_config
+
+    def prompt_ids(self, instruction_ids: torch.Tensor, views: int) -> torch.Tensor:
+        """[vision_start, image x n, vision_end] per view, then the instruction's tokens."""
+        t = self.tok
+        block = [t.vision_start_id] + [t.image_id] * self.tokens_per_view + [t.vision_end_id]
+        vision = torch.tensor(block * views, dtype=torch.long, device=instruction_ids.device)
+        return torch.cat([vision.expand(instruction_ids.shape[0], -1), instruction_ids], dim=1)
+
+    def forward(self, images: torch.Tensor, instruction_ids: torch.Tensor, instruction_mask: torch.Tensor) -> Prefix:
+        """images (B, V, h, w, 3) uint8; instruction ids/mask (B, T)."""
+        bsz, views = images.shape[:2]
+        b = self.cfg.backbone
+        x = images.reshape(bsz * views, *images.shape[2:]).permute(0, 3, 1, 2).float() / 255.0
+        x = F.interpolate(x, size=b.image_size, mode="bilinear", align_corners=False, antialias=True)
+        x = (x - self.pixel_mean) / 0.5
+        pixels = patchify(x, b.patch_size).to(self.model.dtype)
+        grid = torch.tensor([[1, b.image_size[0] // b.patch_size, b.image_size[1] // b.patch_size]] * (bsz * views),
+                            device=images.device)
+        ids = self.prompt_ids(instruction_ids, views)
+        mask = torch.cat([torch.ones(bsz, ids.shape[1] - instruction_ids.shape[1], dtype=torch.bool,
+                                     device=ids.device), instruction_mask.bool()], dim=1)
+        position_ids, _ = self.model.get_rope_index(ids, grid, None, mask.long())
+        out = self.model(input_ids=ids, attention_mask=mask.long(), pixel_values=pixels, image_grid_thw=grid,
+                         position_ids=position_ids, use_cache=True)
+        cache = out.past_key_values
+        keys = [layer.keys for layer in cache.layers]
+        values = [layer.values for layer in cache.layers]
+        return Prefix(keys, values, mask, position_ids.amax(dim=(0, 2)) + 1)
+
+
+def sincos(t: torch.Tensor, dim: int, max_period: float = 4.0) -> torch.Tensor:
+    """(B, H) flow times in [0, 1] -> (B, H, dim) sine-cosine features (as in pi0)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period / 4e-3) * torch.arange(half, device=t.device) / half) / 4e-3
+    angles = 2 * math.pi * t[..., None] * freqs
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+class ActionExpert(nn.Module):
+    """Decoder layers with the backbone's own structure; layer j attends to backbone layer `aligned[j]`."""
+
+    def __init__(self, cfg: PolicyConfig, text_config) -> None:
+        super().__init__()
+        d = text_config.hidden_size
+        self.aligned = cfg.aligned_layers(text_config.num_hidden_layers)
+        self.layers = nn.ModuleList(Qwen3VLTextDecoderLayer(text_config, layer_idx=a) for a in self.aligned)
+        self.norm = Qwen3VLTextRMSNorm(d, eps=text_config.rms_norm_eps)
+        self.rotary = Qwen3VLTextRotaryEmbedding(text_config)
+        self.state_in = nn.Linear(cfg.state_dim, d)
+        self.action_in = nn.Linear(cfg.action_dim, d)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_out = nn.Linear(d, cfg.action_dim)
+        self.width = d
+
+    def _attend(self, layer: Qwen3VLTextDecoderLayer, h: torch.Tensor, pk: torch.Tensor, pv: torch.Tensor,
+                mask: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        attn = layer.self_attn
+        bsz, n, _ = h.shape
+        shape = (bsz, n, -1, attn.head_dim)
+        q = attn.q_norm(attn.q_proj(h).view(shape)).transpose(1, 2)
+        k = attn.k_norm(attn.k_proj(h).view(shape)).transpose(1, 2)
+        v = attn.v_proj(h).view(shape).transpose(1, 2)
+        q, k = apply_rotary_pos_emb(q, k, cos, sin)
+        k = torch.cat([pk.to(k.dtype), k], dim=2).repeat_interleave(attn.num_key_value_groups, dim=1)
+        v = torch.cat([pv.to(v.dtype), v], dim=2).repeat_interleave(attn.num_key_value_groups, dim=1)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], scale=attn.scaling)
+        return attn.o_proj(out.transpose(1, 2).reshape(bsz, n, -1))
+
+    def forward(self, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        """state (B, S), noisy actions (B, H, A), per-token flow times (B, H) -> velocity (B, H, A)."""
+        bsz, horizon, _ = actions.shape
+        tokens = torch.cat([self.state_in(state)[:, None],
+                            self.action_in(actions) + self.time_mlp(sincos(times, self.width))], dim=1)
+        n = tokens.shape[1]
+        # Every suffix token sees the whole (unpadded) prefix and every suffix token.
+        mask = torch.cat([prefix.mask[:, None, :].expand(bsz, n, -1),
+                          torch.ones(bsz, n, n, dtype=torch.bool, device=tokens.device)], dim=2)
+        pos = prefix.next_position[:, None] + torch.arange(n, device=tokens.device)[None]
+        cos, sin = self.rotary(tokens, pos[None].expand(3, -1, -1))
+        h = tokens
+        for layer, a in zip(self.layers, self.aligned, strict=True):
+            h = h + self._attend(layer, layer.input_layernorm(h), prefix.keys[a], prefix.values[a], mask, cos, sin)
+            h = h + layer.mlp(layer.post_attention_layernorm(h))
+        return self.action_out(self.norm(h[:, 1:]))
+
+
+class VLAPolicy(nn.Module):
+    """Backbone + expert + the normalisation statistics saved with the checkpoint."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = Backbone(cfg)
+        self.expert = ActionExpert(cfg, self.backbone.text_config)
+        if cfg.init_expert_from_backbone:
+            for layer, a in zip(self.expert.layers, self.expert.aligned, strict=True):
+                layer.load_state_dict(self.backbone.model.language_model.layers[a].state_dict())
+        for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_std", torch.ones(dim))
+
+    def set_normalisation(self, state_mean, state_std, action_mean, action_std) -> None:
+        for name, value in (("state_mean", state_mean), ("state_std", state_std), ("action_mean", action_mean),
+                            ("action_std", action_std)):
+            getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32).clamp_min(1e-3)
+                                      if name.endswith("std") else torch.as_tensor(value, dtype=torch.float32))
+
+    def tokenize(self, instructions: list[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        ids, mask = self.backbone.tok.encode(instructions)
+        return torch.from_numpy(ids).to(device), torch.from_numpy(mask).to(device)
