@@ -38,11 +38,12 @@ def sample_delay(batch: int, max_delay: int, device=None) -> torch.Tensor:
 
 def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], state: torch.Tensor,
               actions: torch.Tensor, valid: torch.Tensor, delay: torch.Tensor, noise: torch.Tensor | None = None,
-              t: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+              t: torch.Tensor | None = None, net=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean squared velocity error over the postfix tokens that are real (not padding).
 
     images (B, V, h, w, 3) uint8; state (B, S) and actions (B, H, A) in physical units; valid (B, H) bool;
-    delay (B,) prefix lengths. Returns (loss, per-token loss (B, H), zero on the prefix and padding).
+    delay (B,) prefix lengths. `net` runs the forward pass (default: the policy itself; the trainer passes
+    its DistributedDataParallel wrapper). Returns (loss, per-token loss (B, H), zero on prefix and padding).
     """
     bsz, horizon, _ = actions.shape
     a = (actions - policy.action_mean) / policy.action_std
@@ -52,8 +53,7 @@ def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], 
     times = token_times(t, delay, horizon)
     x = times[..., None] * eps + (1 - times[..., None]) * a
     ids, mask = policy.tokenize(instructions, a.device)
-    prefix = policy.backbone(images, ids, mask)
-    v = policy.expert(prefix, s, x, times)
+    v = (net or policy)(images, ids, mask, s, x, times)
     weight = (valid & (torch.arange(horizon, device=a.device)[None] >= delay[:, None])).float()
     per_token = ((v - (eps - a)) ** 2).mean(-1) * weight
     return per_token.sum() / weight.sum().clamp_min(1.0), per_token

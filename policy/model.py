@@ -198,6 +198,11 @@ class VLAPolicy(nn.Module):
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32).clamp_min(1e-3)
                                       if name.endswith("std") else torch.as_tensor(value, dtype=torch.float32))
 
+    def forward(self, images: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor, state: torch.Tensor,
+                actions: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+        """One velocity evaluation from scratch (backbone + expert), normalised units; what training calls."""
+        return self.expert(self.backbone(images, ids, mask), state, actions, times)
+
     def tokenize(self, instructions: list[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         ids, mask = self.backbone.tok.encode(instructions)
         return torch.from_numpy(ids).to(device), torch.from_numpy(mask).to(device)

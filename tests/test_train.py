@@ -1,0 +1,72 @@
+"""The trainer on the real tiny policy: loss falls, checkpoints, resume, and torchrun (gloo) equivalence."""
+
+import itertools
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from policy import PolicyConfig, VLAPolicy
+from policy.checkpoint import load_checkpoint
+from policy.train import TrainConfig, train
+
+HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE))
+from ddp_child import global_batch  # noqa: E402
+
+
+def small_policy() -> VLAPolicy:
+    torch.manual_seed(0)
+    return VLAPolicy(replace(PolicyConfig(), horizon=8, rtc_max_delay=3))
+
+
+def test_training_lowers_the_loss_and_writes_a_checkpoint(tmp_path):
+    losses = train(small_policy(), itertools.repeat(global_batch()), TrainConfig(steps=40, lr=2e-3, warmup=5),
+                   out=tmp_path / "ckpt", lineage={"rounds": {"0": "abc"}})
+    assert len(losses) == 40 and losses[-1] < losses[0] / 3
+    lineage = json.loads((tmp_path / "ckpt" / "lineage.json").read_text())
+    assert lineage["rounds"] == {"0": "abc"} and lineage["steps"] == 40 and len(lineage["loss_curve"]) == 40
+    assert load_checkpoint(tmp_path / "ckpt").cfg.horizon == 8
+
+
+class Interrupted(Exception):
+    pass
+
+
+def batches_then_crash(n: int):
+    for _ in range(n):
+        yield global_batch()
+    raise Interrupted
+
+
+def test_resume_after_an_interruption_matches_an_uninterrupted_run(tmp_path):
+    out, cfg = tmp_path / "ckpt", TrainConfig(steps=10, lr=1e-3, warmup=2, checkpoint_every=3)
+    with pytest.raises(Interrupted):
+        train(small_policy(), batches_then_crash(7), cfg, out=out)  # dies during step 8; last checkpoint: 6
+    assert json.loads((out / "lineage.json").read_text())["steps"] == 6
+    resumed = train(load_checkpoint(out).train(), itertools.repeat(global_batch()), cfg, out=out, resume=True)
+    straight = train(small_policy(), itertools.repeat(global_batch()), cfg)
+    assert len(resumed) == 10
+    assert resumed == pytest.approx(straight, rel=1e-4)  # weights, optimiser state and schedule all came back
+
+
+@pytest.mark.skipif(shutil.which("torchrun") is None and not (Path(sys.executable).parent / "torchrun").exists(),
+                    reason="torchrun not installed")
+def test_torchrun_two_processes_match_one(tmp_path):
+    torchrun = str(Path(sys.executable).parent / "torchrun")
+    env = {**os.environ, "PYTHONPATH": f"{HERE.parent}:{HERE}", "OMP_NUM_THREADS": "1"}
+    one = subprocess.run([sys.executable, str(HERE / "ddp_child.py"), str(tmp_path / "one.json")], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = subprocess.run([torchrun, "--nproc-per-node", "2", "--master-port", "29517", str(HERE / "ddp_child.py"),
+                          str(tmp_path / "two.json")], env=env, capture_output=True, text=True, timeout=300)
+    assert two.returncode == 0, two.stderr[-2000:]
+    a, b = json.loads((tmp_path / "one.json").read_text()), json.loads((tmp_path / "two.json").read_text())
+    assert len(a) == len(b) == 4
+    assert b == pytest.approx(a, rel=1e-3)
