@@ -197,7 +197,81 @@ def bench_store(seconds: float = 6.0) -> dict:
     }
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store}
+def bench_policy(seconds: float = 3.0) -> dict:
+    """Tiny preset, H=50, 10 Euler steps, on the CPU: chunk latency, denoising time of the pruned expert
+    against the full one on the same prefix, and training throughput."""
+    import torch
+
+    from policy import PolicyConfig, VLAPolicy, flow_loss, sample_actions
+    from policy.flow import token_times
+
+    torch.manual_seed(0)
+    pruned, full = VLAPolicy(PolicyConfig()).eval(), VLAPolicy(PolicyConfig(expert="full")).eval()
+    g = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (1, 3, 240, 320, 3), dtype=torch.uint8, generator=g)
+    state, text = torch.randn(1, 14, generator=g), ["fold the towel in half"]
+
+    def timed(fn, min_runs: int = 5) -> float:
+        fn()  # warm-up
+        runs, start = 0, time.perf_counter()
+        while runs < min_runs or time.perf_counter() - start < seconds:
+            fn()
+            runs += 1
+        return (time.perf_counter() - start) / runs
+
+    latency = timed(lambda: sample_actions(pruned, images, text, state))
+
+    def denoise(policy) -> Callable[[], None]:
+        ids, mask = policy.tokenize(text, torch.device("cpu"))
+        with torch.no_grad():
+            prefix = policy.backbone(images, ids, mask)
+        x = torch.randn(1, policy.cfg.horizon, 14)
+
+        def run() -> None:
+            with torch.no_grad():
+                context = policy.expert.context(prefix, state)
+                for k in range(policy.cfg.denoise_steps):
+                    t = torch.full((1,), 1.0 - k / policy.cfg.denoise_steps)
+                    policy.expert(prefix, state, x, token_times(t, torch.zeros(1, dtype=torch.long), 50), context)
+        return run
+
+    t_pruned, t_full = timed(denoise(pruned)), timed(denoise(full))
+    train_policy = VLAPolicy(PolicyConfig()).train()
+    opt = torch.optim.AdamW(train_policy.parameters(), lr=1e-4)
+    batch = 8
+    imgs = torch.randint(0, 256, (batch, 3, 240, 320, 3), dtype=torch.uint8, generator=g)
+
+    def step() -> None:
+        loss, _ = flow_loss(train_policy, imgs, text * batch, torch.randn(batch, 14), torch.randn(batch, 50, 14),
+                            torch.ones(batch, 50, dtype=torch.bool), torch.randint(0, 21, (batch,)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    t_step = timed(step, min_runs=3)
+    params = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    return {
+        "benchmark": "policy",
+        "preset": "tiny",
+        "horizon": 50,
+        "denoise_steps": 10,
+        "torch_threads": torch.get_num_threads(),
+        "chunk_latency_ms": 1000 * latency,
+        "chunk_latency_goal_ms": 100.0,
+        "denoise_ms_pruned": 1000 * t_pruned,
+        "denoise_ms_full": 1000 * t_full,
+        "pruned_over_full": t_pruned / t_full,
+        "pruned_over_full_goal": 0.55,
+        "train_samples_per_s": batch / t_step,
+        "params_backbone": params(pruned.backbone),
+        "params_expert_pruned": params(pruned.expert),
+        "params_expert_full": params(full.expert),
+        "peak_memory_mb": peak_memory_mb(),
+        "machine": machine(),
+    }
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store, "policy": bench_policy}
 
 
 def run_benchmark(name: str, seconds: float | None = None) -> dict:

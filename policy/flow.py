@@ -75,10 +75,11 @@ def sample_actions(policy: VLAPolicy, images: torch.Tensor, instructions: list[s
         x[:, :d] = (committed - policy.action_mean) / policy.action_std
     ids, mask = policy.tokenize(instructions, state.device)
     prefix = policy.backbone(images, ids, mask)
+    context = policy.expert.context(prefix, s)  # one backbone pass and one context for all steps
     steps = cfg.denoise_steps
     for k in range(steps):
         t = torch.full((bsz,), 1.0 - k / steps, device=state.device)
-        v = policy.expert(prefix, s, x, token_times(t, delay, horizon))
+        v = policy.expert(prefix, s, x, token_times(t, delay, horizon), context)
         x[:, d:] = x[:, d:] - v[:, d:] / steps
     out = x * policy.action_std + policy.action_mean
     if d:

@@ -143,7 +143,7 @@ class ActionExpert(nn.Module):
         self.action_in = nn.Linear(cfg.action_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.action_out = nn.Linear(d, cfg.action_dim)
-        self.width = d
+        self.width, self.horizon = d, cfg.horizon
 
     def _attend(self, layer: Qwen3VLTextDecoderLayer, h: torch.Tensor, pk: torch.Tensor, pv: torch.Tensor,
                 mask: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -159,18 +159,24 @@ class ActionExpert(nn.Module):
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None], scale=attn.scaling)
         return attn.o_proj(out.transpose(1, 2).reshape(bsz, n, -1))
 
-    def forward(self, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-        """state (B, S), noisy actions (B, H, A), per-token flow times (B, H) -> velocity (B, H, A)."""
-        bsz, horizon, _ = actions.shape
-        tokens = torch.cat([self.state_in(state)[:, None],
-                            self.action_in(actions) + self.time_mlp(sincos(times, self.width))], dim=1)
-        n = tokens.shape[1]
-        # Every suffix token sees the whole (unpadded) prefix and every suffix token.
+    def context(self, prefix: Prefix, state: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What stays fixed across denoising steps: the state token, the attention mask and the rotary
+        embedding of the suffix positions. Computed once per chunk by `sample_actions`."""
+        bsz, n = state.shape[0], self.horizon + 1
         mask = torch.cat([prefix.mask[:, None, :].expand(bsz, n, -1),
-                          torch.ones(bsz, n, n, dtype=torch.bool, device=tokens.device)], dim=2)
-        pos = prefix.next_position[:, None] + torch.arange(n, device=tokens.device)[None]
-        cos, sin = self.rotary(tokens, pos[None].expand(3, -1, -1))
-        h = tokens
+                          torch.ones(bsz, n, n, dtype=torch.bool, device=state.device)], dim=2)
+        pos = prefix.next_position[:, None] + torch.arange(n, device=state.device)[None]
+        cos, sin = self.rotary(state[:, None], pos[None].expand(3, -1, -1))
+        return self.state_in(state)[:, None], mask, cos, sin
+
+    def forward(self, prefix: Prefix, state: torch.Tensor, actions: torch.Tensor, times: torch.Tensor,
+                context: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
+        """state (B, S), noisy actions (B, H, A), per-token flow times (B, H) -> velocity (B, H, A).
+
+        Every suffix token (state, then H actions) sees the whole unpadded prefix and every suffix token.
+        """
+        state_token, mask, cos, sin = context if context is not None else self.context(prefix, state)
+        h = torch.cat([state_token, self.action_in(actions) + self.time_mlp(sincos(times, self.width))], dim=1)
         for layer, a in zip(self.layers, self.aligned, strict=True):
             h = h + self._attend(layer, layer.input_layernorm(h), prefix.keys[a], prefix.values[a], mask, cos, sin)
             h = h + layer.mlp(layer.post_attention_layernorm(h))
