@@ -271,7 +271,47 @@ def bench_policy(seconds: float = 3.0) -> dict:
     }
 
 
-BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store, "policy": bench_policy}
+def bench_executor(seconds: float = 6.0) -> dict:
+    """The three execution modes at 50 Hz against a simulated chunk policy with 100-300 ms latency: the
+    largest action jump at chunk switches, and the longest the control loop waited in one tick."""
+    from hgdagger.executor import ChunkExecutor, simulated_policy
+
+    hz, horizon = 50.0, 50
+    freqs = np.linspace(0.25, 0.5, 14)
+
+    def trajectory(t: float) -> np.ndarray:
+        return 0.5 * np.sin(2 * np.pi * freqs * t)
+
+    out: dict = {"benchmark": "executor", "hz": hz, "horizon": horizon, "latency_s": [0.1, 0.3],
+                 "chunk_error_rad": 0.05, "seconds_per_mode": seconds}
+    for mode in ("sync", "naive", "rtc"):
+        infer = simulated_policy(trajectory, horizon, hz, (0.1, 0.3), error=0.05, seed=1)
+        ex = ChunkExecutor(infer, mode, horizon, low=-np.ones(14) * 3, high=np.ones(14) * 3, replan_every=10,
+                           initial_delay=15, hz=hz)
+        ticks, waits, prev, steps = int(seconds * hz), [], None, []
+        start = time.perf_counter()
+        for k in range(ticks):
+            t0 = time.perf_counter()
+            action = ex.step(k / hz)
+            waits.append(time.perf_counter() - t0)
+            if action is not None and prev is not None:
+                steps.append(float(np.max(np.abs(action - prev))))
+            prev = action
+            time.sleep(max(0.0, start + (k + 1) / hz - time.perf_counter()))
+        jumps = ex.stats.switch_jumps[1:]  # the first switch follows the initial wait
+        out[mode] = {"max_switch_jump": max(jumps) if jumps else 0.0, "max_step": max(steps) if steps else 0.0,
+                     "chunks": ex.stats.chunks, "max_tick_wait_ms": 1000 * max(waits),
+                     "p99_tick_wait_ms": 1000 * float(np.percentile(waits, 99)),
+                     "mean_delay_ticks": float(np.mean(ex.stats.delays)) if ex.stats.delays else 0.0}
+    out["rtc_over_naive_jump"] = out["rtc"]["max_switch_jump"] / max(out["naive"]["max_switch_jump"], 1e-9)
+    out["goal_rtc_over_naive_jump"] = 0.3
+    out["peak_memory_mb"] = peak_memory_mb()
+    out["machine"] = machine()
+    return out
+
+
+BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store, "policy": bench_policy,
+                                              "executor": bench_executor}
 
 
 def run_benchmark(name: str, seconds: float | None = None) -> dict:
