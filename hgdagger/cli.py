@@ -63,15 +63,18 @@ def eval_(
     get_task(task)
     h, w = _image_size(image_size)
     config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple)
-    if policy != "expert":
+    if policy == "expert":
+        make = lambda: FoldingExpert(scene_config=config)  # noqa: E731
+    else:
+        from hgdagger.policy_controller import PolicyController
+
         path = Path(policy)
-        if not path.exists():
+        if not (path / "model.safetensors").exists():
             raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
-        raise UsageError(f"{policy!r}: this version evaluates only --policy expert.")
+        make = lambda: PolicyController(path)  # noqa: E731
     with Progress(transient=True, disable=as_json) as bar:
         job = bar.add_task(f"{policy} on {task}", total=episodes)
-        summary = evaluate(config, lambda: FoldingExpert(scene_config=config), episodes, seed, perturb,
-                           progress=lambda r: bar.advance(job))
+        summary = evaluate(config, make, episodes, seed, perturb, progress=lambda r: bar.advance(job))
     result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
               **summary.to_dict()}
 
@@ -178,6 +181,37 @@ def dataset_verify(
         raise UsageError(f"{report['dataset']}: {report['problems'][0]}{more}")
     if not as_json:
         print(f"{report['dataset']}: ok ({len(report['rounds'])} rounds verified)")
+
+
+@app.command("train")
+def train_cmd(
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
+    rounds: Annotated[str, typer.Option(help="Comma-separated rounds to train on.")] = "0",
+    out: Annotated[Path | None, typer.Option(help="Checkpoint folder (default checkpoints/<dataset>/train).")] = None,
+    preset: Annotated[str, typer.Option(help="Policy preset for a fresh policy.")] = "tiny",
+    parent: Annotated[Path | None, typer.Option(help="Continue from this checkpoint.")] = None,
+    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 2000,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
+    resume: Annotated[bool, typer.Option(help="Resume an interrupted run in --out.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Train the flow-matching policy on rounds of a dataset (under torchrun: data-parallel)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from hgdagger.training import train_on_rounds
+
+    path = dataset_path(dataset)
+    chosen = [int(x) for x in rounds.split(",")]
+    out = out or Path("checkpoints") / path.name / "train"
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
+        job = bar.add_task(f"train -> {out}", total=steps, loss=float("nan"))
+        result = train_on_rounds(path, chosen, out, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
+                                 parent=parent, resume=resume,
+                                 progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
+    _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
+                                           f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; checkpoint {r['checkpoint']}"))
 
 
 export_app = typer.Typer(help="Write a dataset in another format.", no_args_is_help=True)

@@ -1,0 +1,50 @@
+"""The trained policy as a controller for headless episodes: chunks from the cameras, executed in order.
+
+Headless evaluation is not real time, so it runs synchronously: a fresh chunk every `replan_every`
+ticks from the current observation (the executor's `sync` mode, without a thread). Observations are
+rendered only when a chunk is requested.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hgdagger.errors import UsageError
+from hgdagger.scene.sim import FoldingScene
+from policy import sample_actions
+from policy.checkpoint import load_checkpoint
+
+
+class PolicyController:
+    def __init__(self, checkpoint: Path, replan_every: int = 10) -> None:
+        if not (checkpoint / "model.safetensors").exists():
+            raise UsageError(f"no checkpoint at {checkpoint} (model.safetensors is missing); train one with "
+                             "`hgdagger train`.")
+        torch.set_grad_enabled(False)
+        self.policy = load_checkpoint(checkpoint)
+        self.replan_every = replan_every
+        self.chunk: np.ndarray | None = None
+        self.index = 0
+        self.rejected = 0
+
+    def reset(self, scene: FoldingScene) -> None:
+        self.chunk, self.index = None, 0
+
+    def action(self, scene: FoldingScene) -> np.ndarray:
+        if self.chunk is None or self.index >= self.replan_every:
+            obs = scene.observe()
+            images = torch.from_numpy(np.stack([obs.images[c] for c in self.policy.cfg.cameras])[None])
+            state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
+            chunk = sample_actions(self.policy, images, [obs.instruction], state)[0].numpy().astype(np.float64)
+            if np.all(np.isfinite(chunk)):
+                self.chunk, self.index = chunk, 0
+            else:
+                self.rejected += 1  # keep executing the previous chunk (or hold) rather than send NaN
+                if self.chunk is None:
+                    return scene.qpos()
+        action = self.chunk[min(self.index, len(self.chunk) - 1)]
+        self.index += 1
+        return action
