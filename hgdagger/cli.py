@@ -211,7 +211,8 @@ def train_cmd(
                                  parent=parent, resume=resume,
                                  progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
-                                           f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; checkpoint {r['checkpoint']}"))
+                                           f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
+                                           f"checkpoint {r['checkpoint']}"))
 
 
 export_app = typer.Typer(help="Write a dataset in another format.", no_args_is_help=True)
