@@ -140,3 +140,20 @@ def test_demos_write_one_rerun_recording_per_episode_with_every_step(tmp_path):
     for entity in ("/gate", "/action/operator", "/cameras/top", "/world/cloth"):
         table = recording.view(index="step", contents=entity).select().read_all()
         assert table.num_rows == steps, entity
+
+
+def test_train_on_demos_then_evaluate_the_checkpoint(demos, tmp_path):
+    ckpt = tmp_path / "ckpt"
+    r = hgdagger("train", "--dataset", str(demos), "--rounds", "0", "--steps", "4", "--out", str(ckpt), "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["steps"] == 4 and out["frames"] == Dataset.open(demos).info(0).frames
+    lineage = json.loads((ckpt / "lineage.json").read_text())
+    assert lineage["rounds"] == {"0": None} and len(lineage["loss_curve"]) == 4  # round 0 is still open
+    r = hgdagger("eval", "--policy", str(ckpt), "--episodes", "1", "--seed", "5000", "--image-size", "48x64",
+                 "--json")
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout)["results"][0]
+    assert result["steps"] > 0 and result["duration"] <= 20.0
+    one_line_error(hgdagger("train", "--dataset", str(demos), "--rounds", "4", "--steps", "1",
+                            "--out", str(tmp_path / "x")), "round 4 does not exist")
