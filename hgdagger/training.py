@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -68,7 +69,8 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     cameras = tuple(c for c in cfg.cameras if c in ds.schema.cameras)
     if cameras != cfg.cameras:
         raise UsageError(f"the policy needs cameras {cfg.cameras}; {dataset} has {ds.schema.cameras}.")
-    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights, seed=0)
+    # Under torchrun each rank draws its own samples (its shard of the stream).
+    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights, seed=int(os.environ.get("RANK", "0")))
     lineage = {"dataset": str(dataset), "rounds": {str(n): ds.info(n).hash for n in rounds},
                "parent": str(parent) if parent else None, "preset": cfg.name, "batch_size": batch_size,
                "frames": len(sampler), "weights": weights, "started": time.time()}
