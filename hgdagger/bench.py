@@ -222,9 +222,8 @@ def bench_policy(seconds: float = 3.0) -> dict:
     latency = timed(lambda: sample_actions(pruned, images, text, state))
 
     def denoise(policy) -> Callable[[], None]:
-        ids, mask = policy.tokenize(text, torch.device("cpu"))
         with torch.no_grad():
-            prefix = policy.backbone(images, ids, mask)
+            prefix = policy.backbone(images, text)
         x = torch.randn(1, policy.cfg.horizon, 14)
 
         def run() -> None:

@@ -52,8 +52,7 @@ def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], 
     t = sample_time(bsz, device=a.device) if t is None else t
     times = token_times(t, delay, horizon)
     x = times[..., None] * eps + (1 - times[..., None]) * a
-    ids, mask = policy.tokenize(instructions, a.device)
-    v = (net or policy)(images, ids, mask, s, x, times)
+    v = (net or policy)(images, instructions, s, x, times)
     weight = (valid & (torch.arange(horizon, device=a.device)[None] >= delay[:, None])).float()
     per_token = ((v - (eps - a)) ** 2).mean(-1) * weight
     return per_token.sum() / weight.sum().clamp_min(1.0), per_token
@@ -73,8 +72,7 @@ def sample_actions(policy: VLAPolicy, images: torch.Tensor, instructions: list[s
     delay = torch.full((bsz,), d, device=state.device)
     if d:
         x[:, :d] = (committed - policy.action_mean) / policy.action_std
-    ids, mask = policy.tokenize(instructions, state.device)
-    prefix = policy.backbone(images, ids, mask)
+    prefix = policy.backbone(images, instructions)
     context = policy.expert.context(prefix, s)  # one backbone pass and one context for all steps
     steps = cfg.denoise_steps
     for k in range(steps):

@@ -16,6 +16,7 @@ straight into the next retained one. The full expert (`expert="full"`) keeps all
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -74,16 +75,30 @@ class Prefix:
 
 
 class Backbone(nn.Module):
-    """Qwen3-VL: three views and the instruction -> prefix K/V of every layer, in one pass."""
+    """Qwen3-VL: three views and the instruction -> prefix K/V of every layer, in one pass.
+
+    `tiny`: built in code with the byte tokenizer and Qwen-VL's patch layout. With `backbone.path`: the
+    weights, processor and tokenizer of a local Qwen3-VL folder (`from_pretrained(..., local_files_only=True)`).
+    """
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
+        self.cfg = cfg
+        self.tok = ByteTokenizer(max_length=cfg.max_text_tokens)
+        self.processor = None
         if cfg.backbone.path is not None:
-            raise PolicyConfigError(f"preset {cfg.name!r} loads Qwen3-VL weights from {cfg.backbone.path}; loading "
-                                    "real weights is not implemented in this version, use the 'tiny' preset.")
-        self.cfg, self.tok = cfg, ByteTokenizer(max_length=cfg.max_text_tokens)
-        self.qwen_config = tiny_qwen3vl_config(cfg, self.tok)
-        self.model = Qwen3VLModel(self.qwen_config)
+            path = Path(cfg.backbone.path)
+            if not (path / "config.json").exists():
+                raise PolicyConfigError(f"no Qwen3-VL weights at {path} (config.json is missing); put the model "
+                                        "folder there, or use the 'tiny' preset.")
+            from transformers import AutoProcessor
+
+            self.processor = AutoProcessor.from_pretrained(path, local_files_only=True)
+            self.model = Qwen3VLModel.from_pretrained(path, local_files_only=True)
+            self.qwen_config = self.model.config
+        else:
+            self.qwen_config = tiny_qwen3vl_config(cfg, self.tok)
+            self.model = Qwen3VLModel(self.qwen_config)
         b = cfg.backbone
         self.tokens_per_view = (b.image_size[0] // b.patch_size) * (b.image_size[1] // b.patch_size) // MERGE**2
         self.register_buffer("pixel_mean", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1), persistent=False)
@@ -92,33 +107,44 @@ class Backbone(nn.Module):
     def text_config(self):
         return self.qwen_config.text_config
 
-    def prompt_ids(self, instruction_ids: torch.Tensor, views: int) -> torch.Tensor:
-        """[vision_start, image x n, vision_end] per view, then the instruction's tokens."""
-        t = self.tok
-        block = [t.vision_start_id] + [t.image_id] * self.tokens_per_view + [t.vision_end_id]
-        vision = torch.tensor(block * views, dtype=torch.long, device=instruction_ids.device)
-        return torch.cat([vision.expand(instruction_ids.shape[0], -1), instruction_ids], dim=1)
-
-    def forward(self, images: torch.Tensor, instruction_ids: torch.Tensor, instruction_mask: torch.Tensor) -> Prefix:
-        """images (B, V, h, w, 3) uint8; instruction ids/mask (B, T)."""
+    def _tiny_inputs(self, images: torch.Tensor, instructions: list[str]) -> dict:
         bsz, views = images.shape[:2]
-        b = self.cfg.backbone
+        b, t = self.cfg.backbone, self.tok
         x = images.reshape(bsz * views, *images.shape[2:]).permute(0, 3, 1, 2).float() / 255.0
         x = F.interpolate(x, size=b.image_size, mode="bilinear", align_corners=False, antialias=True)
-        x = (x - self.pixel_mean) / 0.5
-        pixels = patchify(x, b.patch_size).to(self.model.dtype)
+        pixels = patchify((x - self.pixel_mean) / 0.5, b.patch_size).to(self.model.dtype)
         grid = torch.tensor([[1, b.image_size[0] // b.patch_size, b.image_size[1] // b.patch_size]] * (bsz * views),
                             device=images.device)
-        ids = self.prompt_ids(instruction_ids, views)
-        mask = torch.cat([torch.ones(bsz, ids.shape[1] - instruction_ids.shape[1], dtype=torch.bool,
-                                     device=ids.device), instruction_mask.bool()], dim=1)
-        position_ids, _ = self.model.get_rope_index(ids, grid, None, mask.long())
-        out = self.model(input_ids=ids, attention_mask=mask.long(), pixel_values=pixels, image_grid_thw=grid,
+        ids, text_mask = (torch.from_numpy(a).to(images.device) for a in t.encode(instructions))
+        block = [t.vision_start_id] + [t.image_id] * self.tokens_per_view + [t.vision_end_id]
+        vision = torch.tensor(block * views, dtype=torch.long, device=images.device).expand(bsz, -1)
+        mask = torch.cat([torch.ones_like(vision, dtype=torch.bool), text_mask], dim=1)
+        return {"input_ids": torch.cat([vision, ids], dim=1), "attention_mask": mask, "pixel_values": pixels,
+                "image_grid_thw": grid}
+
+    def _processor_inputs(self, images: torch.Tensor, instructions: list[str]) -> dict:
+        p = self.processor
+        block = f"{p.vision_start_token}{p.image_token}{p.vision_end_token}"
+        views = images.shape[1]
+        arrays = [[images[i, v].cpu().numpy() for v in range(views)] for i in range(images.shape[0])]
+        out = p(text=[block * views + text for text in instructions], images=arrays, return_tensors="pt",
+                padding=True)
+        return {"input_ids": out["input_ids"].to(images.device),
+                "attention_mask": out["attention_mask"].to(images.device).bool(),
+                "pixel_values": out["pixel_values"].to(images.device, self.model.dtype),
+                "image_grid_thw": out["image_grid_thw"].to(images.device)}
+
+    def forward(self, images: torch.Tensor, instructions: list[str]) -> Prefix:
+        """images (B, V, h, w, 3) uint8 and B instructions -> the prefix."""
+        inputs = (self._processor_inputs if self.processor is not None else self._tiny_inputs)(images, instructions)
+        mask = inputs["attention_mask"]
+        position_ids, _ = self.model.get_rope_index(inputs["input_ids"], inputs["image_grid_thw"], None, mask.long())
+        out = self.model(input_ids=inputs["input_ids"], attention_mask=mask.long(),
+                         pixel_values=inputs["pixel_values"], image_grid_thw=inputs["image_grid_thw"],
                          position_ids=position_ids, use_cache=True)
         cache = out.past_key_values
-        keys = [layer.keys for layer in cache.layers]
-        values = [layer.values for layer in cache.layers]
-        return Prefix(keys, values, mask, position_ids.amax(dim=(0, 2)) + 1)
+        return Prefix([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers], mask,
+                      position_ids.amax(dim=(0, 2)) + 1)
 
 
 def sincos(t: torch.Tensor, dim: int, max_period: float = 4.0) -> torch.Tensor:
@@ -204,11 +230,7 @@ class VLAPolicy(nn.Module):
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32).clamp_min(1e-3)
                                       if name.endswith("std") else torch.as_tensor(value, dtype=torch.float32))
 
-    def forward(self, images: torch.Tensor, ids: torch.Tensor, mask: torch.Tensor, state: torch.Tensor,
-                actions: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
+    def forward(self, images: torch.Tensor, instructions: list[str], state: torch.Tensor, actions: torch.Tensor,
+                times: torch.Tensor) -> torch.Tensor:
         """One velocity evaluation from scratch (backbone + expert), normalised units; what training calls."""
-        return self.expert(self.backbone(images, ids, mask), state, actions, times)
-
-    def tokenize(self, instructions: list[str], device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        ids, mask = self.backbone.tok.encode(instructions)
-        return torch.from_numpy(ids).to(device), torch.from_numpy(mask).to(device)
+        return self.expert(self.backbone(images, instructions), state, actions, times)

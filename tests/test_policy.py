@@ -27,8 +27,7 @@ def batch():
 
 
 def velocity(policy, batch, prefix=None):
-    ids, mask = policy.tokenize(batch["instructions"], torch.device("cpu"))
-    prefix = prefix or policy.backbone(batch["images"], ids, mask)
+    prefix = prefix or policy.backbone(batch["images"], batch["instructions"])
     x = torch.randn(B, H, A, generator=torch.Generator().manual_seed(2))
     return policy.expert(prefix, batch["state"], x, torch.full((B, H), 0.5)), prefix
 
@@ -132,6 +131,6 @@ def test_presets_and_bad_config():
         PolicyConfig(horizon=10, rtc_max_delay=10)
 
 
-def test_real_weight_presets_say_they_are_not_loadable_yet():
-    with pytest.raises(PolicyConfigError, match="not implemented"):
+def test_real_weight_preset_without_its_folder_says_where_to_put_it():
+    with pytest.raises(PolicyConfigError, match="no Qwen3-VL weights at models/Qwen3-VL-2B-Instruct"):
         VLAPolicy(get_preset("qwen3vl-2b"))
