@@ -1,6 +1,6 @@
 """The trained policy as a controller for headless episodes: chunks from the cameras, executed in order.
 
-Headless evaluation is not real time, so it runs synchronously: a fresh chunk every `replan_every`
+Headless evaluation is not real time, so it runs synchronously: a fresh chunk every `replan_every` (5)
 ticks from the current observation (the executor's `sync` mode, without a thread). Observations are
 rendered only when a chunk is requested. Joint targets move at most `joint_speed` rad/s (as the expert's
 IK does): a policy's chunk may start far from the current pose, and a jump of a radian in one tick would
@@ -21,7 +21,7 @@ from policy.checkpoint import load_checkpoint
 
 
 class PolicyController:
-    def __init__(self, checkpoint: Path, replan_every: int = 10, joint_speed: float = 3.0) -> None:
+    def __init__(self, checkpoint: Path, replan_every: int = 5, joint_speed: float = 3.0) -> None:
         if not (checkpoint / "model.safetensors").exists():
             raise UsageError(f"no checkpoint at {checkpoint} (model.safetensors is missing); train one with "
                              "`hgdagger train`.")
