@@ -32,16 +32,22 @@ class PolicyController:
         self.chunk: np.ndarray | None = None
         self.index = 0
         self.rejected = 0
+        self.generator = torch.Generator().manual_seed(0)
 
     def reset(self, scene: FoldingScene) -> None:
         self.chunk, self.index, self.last = None, 0, scene.qpos()
+        # The flow's noise is drawn from the episode's seed, so an evaluation is reproducible.
+        self.generator = torch.Generator().manual_seed(int(scene.seed or 0))
 
     def action(self, scene: FoldingScene) -> np.ndarray:
         if self.chunk is None or self.index >= self.replan_every:
             obs = scene.observe()
             images = torch.from_numpy(np.stack([obs.images[c] for c in self.policy.cfg.cameras])[None])
             state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
-            chunk = sample_actions(self.policy, images, [obs.instruction], state)[0].numpy().astype(np.float64)
+            cfg = self.policy.cfg
+            noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=self.generator)
+            chunk = sample_actions(self.policy, images, [obs.instruction], state, noise=noise)[0]
+            chunk = chunk.numpy().astype(np.float64)
             if np.all(np.isfinite(chunk)):
                 self.chunk, self.index = chunk, 0
             else:
