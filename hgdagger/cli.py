@@ -107,16 +107,11 @@ def demos(
 
     from hgdagger.demos import record_demos
     from hgdagger.scene import SceneConfig, get_task
-    from hgdagger.store import Dataset
 
     get_task(task)
     h, w = _image_size(image_size)
     config = SceneConfig(task=task, image_height=h, image_width=w)
     path = dataset_path(dataset)
-    if (path / "dataset.json").exists():
-        ds = Dataset.open(path)
-        if 0 in ds.rounds() and ds.info(0).status == "sealed":
-            raise UsageError(f"round 0 of {path} is sealed; record demonstrations into a new --dataset.")
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"demos -> {path}", total=episodes)
         rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job), rerun=rerun)

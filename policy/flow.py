@@ -26,7 +26,7 @@ def token_times(t: torch.Tensor, delay: torch.Tensor, horizon: int) -> torch.Ten
     return torch.where(steps < delay[:, None], torch.full_like(t[:, None], PREFIX_TIME), t[:, None].expand(-1, horizon))
 
 
-def sample_time(batch: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+def sample_time(batch: int, device=None) -> torch.Tensor:
     beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
     return (beta.sample((batch,)) * 0.999 + 0.001).to(device)
 

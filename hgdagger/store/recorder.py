@@ -16,6 +16,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,6 +25,7 @@ from hgdagger.store.dataset import Dataset
 from hgdagger.store.rounds import WRITE_BATCH
 
 _STOP = object()
+STALL_WINDOW = 100_000  # control steps of stall timings kept (bounded: sessions run for hours)
 
 
 @dataclass
@@ -42,9 +44,9 @@ class _Episode:
 
 @dataclass
 class RecorderStats:
-    """Per add_step wall times (s) the control thread spent in the recorder."""
+    """Per add_step wall times (s) the control thread spent in the recorder (the last STALL_WINDOW)."""
 
-    stalls: list[float] = field(default_factory=list)
+    stalls: deque[float] = field(default_factory=lambda: deque(maxlen=STALL_WINDOW))
 
 
 class Recorder:
