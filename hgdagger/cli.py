@@ -122,6 +122,97 @@ def demos(
                                            f"{r['success_rate']:.0%} folded) into round 0 of {r['dataset']}"))
 
 
+def _session_policy(policy: str | None, path: Path) -> str:
+    """The policy a session runs: as given, else the newest aggregated checkpoint, else the noisy expert."""
+    from hgdagger.experts.noisy import NAME
+    from hgdagger.rounds import latest_checkpoint
+
+    if policy is None:
+        found = latest_checkpoint(path)
+        if found is not None:
+            return str(found)
+        print(f"no trained policy for {path} yet (no checkpoints/{path.name}/round_NNN): the policy is the "
+              f"scripted expert with drifting joint errors ({NAME}); `hgdagger aggregate` trains one from the "
+              "recorded rounds.", file=sys.stderr)
+        return NAME
+    if policy not in ("expert", NAME) and not (Path(policy) / "model.safetensors").exists():
+        raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert, {NAME} or a checkpoint folder.")
+    return policy
+
+
+def _session_scene(task: str, image_size: str | None, path: Path):
+    """The scene of a session recording into `path`: its cameras' size is the dataset's unless given."""
+    from hgdagger.scene import SceneConfig, get_task
+    from hgdagger.store import Dataset
+
+    get_task(task)
+    if image_size is None:
+        h, w = Dataset.open(path).schema.image_size if (path / "dataset.json").exists() else (240, 320)
+    else:
+        h, w = _image_size(image_size)
+    return SceneConfig(task=task, image_height=h, image_width=w)
+
+
+def _session_round(round_number: int | None, path: Path, config) -> int:
+    """The round a session records into: as given (1 or later, no gap), else `collection_round`."""
+    from hgdagger.demos import schema_for
+    from hgdagger.rounds import collection_round
+    from hgdagger.store import Dataset
+
+    rounds = Dataset.open(path, schema_for(config)).rounds() if (path / "dataset.json").exists() else []
+    if round_number is None:
+        return collection_round(Dataset.open(path, schema_for(config))) if rounds else 1
+    if round_number < 1:
+        raise UsageError("round 0 holds the demonstrations (`hgdagger demos`); collect into round 1 or later.")
+    if round_number > max([0, *rounds]) + 1:
+        raise UsageError(f"round {round_number} would leave a gap (the dataset's rounds: "
+                         f"{', '.join(map(str, rounds)) or 'none'}); use --round {max([0, *rounds]) + 1}.")
+    return round_number
+
+
+@app.command()
+def collect(
+    operator: Annotated[str, typer.Option(help="Who takes over: 'scripted' (the simulated operator).")] = "scripted",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 10,
+    round_number: Annotated[int | None, typer.Option("--round", help="Round to record into (default: the open "
+                                                     "round after the demonstrations, else the next).")] = None,
+    policy: Annotated[str | None, typer.Option(help="Checkpoint folder, 'expert' or 'noisy-expert' (default: "
+                                               "the newest aggregated checkpoint, else noisy-expert).")] = None,
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
+    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 1000,
+    executor: Annotated[str, typer.Option(help="Chunk execution: sync (reproducible) or rtc (threaded).")] = "sync",
+    image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
+                                                   "else 240x320).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """The gated session without a browser: the simulated operator takes over when the policy goes wrong."""
+    from rich.progress import Progress
+
+    from hgdagger.collect import collect as run
+
+    if operator != "scripted":
+        raise UsageError(f"unknown operator {operator!r}; `collect` runs the simulated operator: --operator scripted "
+                         "(the browser operator is `hgdagger serve`).")
+    if executor not in ("sync", "rtc"):
+        raise UsageError(f"unknown executor mode {executor!r}; use sync or rtc.")
+    path = dataset_path(dataset)
+    config = _session_scene(task, image_size, path)
+    n = _session_round(round_number, path, config)
+    spec = _session_policy(policy, path)
+    with Progress(disable=as_json) as bar:
+        job = bar.add_task(f"collect round {n} -> {path}", total=episodes)
+        result = run(path, config, spec, n, episodes, seed, mode=executor, progress=lambda r: bar.advance(job))
+
+    def render(r: dict) -> None:
+        t = r["round_totals"]
+        print(f"round {r['round']} of {r['dataset']}: {r['collected']} episodes collected with {r['policy']}; the "
+              f"round's intervention rate {t['intervention_rate']:.1%} ({t['human_steps']} of {t['steps']} steps), "
+              f"{t['takeovers_per_episode']:.2f} takeovers per episode, {t['success_rate']:.0%} folded")
+
+    _emit(result, as_json, render)
+
+
 dataset_app = typer.Typer(help="Inspect and check datasets.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
 

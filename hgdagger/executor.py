@@ -63,10 +63,11 @@ class ChunkExecutor:
         self._tick = 0
 
     def reset(self) -> None:
-        """Forget the current chunk and any inference in flight."""
+        """Forget the current chunk, any inference in flight and the last action (`step` returns None until a
+        fresh chunk arrives: the caller holds its pose)."""
         with self._lock:
             self._generation += 1
-            self._chunk, self._pending, self._ready, self._index = None, None, None, 0
+            self._chunk, self._pending, self._ready, self._index, self._last = None, None, None, 0, None
 
     def _check(self, chunk: np.ndarray) -> np.ndarray | None:
         chunk = np.asarray(chunk, dtype=np.float64)
@@ -85,6 +86,8 @@ class ChunkExecutor:
         log.warning("executor: %s", reason)
 
     def _request(self, obs) -> None:
+        if callable(obs):  # rendered only now, on the control thread, when a chunk is really requested
+            obs = obs()
         committed = None
         if self.mode == "rtc" and self._chunk is not None:
             start = self._index
@@ -106,7 +109,10 @@ class ChunkExecutor:
             threading.Thread(target=work, name="hgdagger-inference", daemon=True).start()
 
     def step(self, obs) -> np.ndarray | None:
-        """The action for this tick (None only before the very first chunk has arrived)."""
+        """The action for this tick (None only before the very first chunk has arrived).
+
+        `obs` may be a function returning the observation; it is called only if a chunk is requested.
+        """
         with self._lock:
             ready, self._ready = self._ready, None
         if ready is not None:

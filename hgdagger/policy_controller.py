@@ -1,64 +1,104 @@
-"""The trained policy as a controller for headless episodes: chunks from the cameras, executed in order.
+"""A trained checkpoint as a controller: action chunks from the cameras, run through the ChunkExecutor.
 
-Headless evaluation is not real time, so it runs synchronously: a fresh chunk every `replan_every` (5)
-ticks from the current observation (the executor's `sync` mode, without a thread). Observations are
-rendered only when a chunk is requested. Joint targets move at most `joint_speed` rad/s (as the expert's
-IK does): a policy's chunk may start far from the current pose, and a jump of a radian in one tick would
-slam the arm (and blow up the simulation).
+Headless evaluation is not real time, so it runs in the executor's `sync` mode: a fresh chunk every
+`replan_every` (5) ticks from the current observation, rendered only when a chunk is requested. The live
+session runs the same controller in `rtc` mode (inference on its own thread, committed prefix). Joint
+targets move at most `joint_speed` rad/s (as the expert's IK does): a chunk may start far from the current
+pose, and a jump of a radian in one tick would slam the arm (and blow up the simulation).
 """
 
 from __future__ import annotations
 
+import threading
+from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from hgdagger.errors import UsageError
+from hgdagger.executor import ChunkExecutor
+from hgdagger.scene.observation import JOINT_INDEX, Observation
 from hgdagger.scene.sim import FoldingScene
 from policy import sample_actions
 from policy.checkpoint import load_checkpoint
 
 
+def limit_rate(target: np.ndarray, last: np.ndarray, max_step: float) -> np.ndarray:
+    """`target` with each arm joint moved at most `max_step` from `last` (grippers may open or close at once)."""
+    action = np.array(target, dtype=np.float64)
+    j = JOINT_INDEX
+    action[j] = np.clip(action[j], last[j] - max_step, last[j] + max_step)
+    return action
+
+
 class PolicyController:
-    def __init__(self, checkpoint: Path, replan_every: int = 5, joint_speed: float = 3.0) -> None:
+    def __init__(self, checkpoint: Path, mode: str = "sync", replan_every: int = 5, joint_speed: float = 3.0) -> None:
+        checkpoint = Path(checkpoint)
         if not (checkpoint / "model.safetensors").exists():
             raise UsageError(f"no checkpoint at {checkpoint} (model.safetensors is missing); train one with "
-                             "`hgdagger train`.")
+                             "`hgdagger train` or `hgdagger aggregate`.")
         torch.set_grad_enabled(False)
+        self.checkpoint = checkpoint
         self.policy = load_checkpoint(checkpoint)
-        self.replan_every, self.joint_speed = replan_every, joint_speed
+        self.mode, self.replan_every, self.joint_speed = mode, replan_every, joint_speed
+        self.executor: ChunkExecutor | None = None
         self.last: np.ndarray | None = None
-        self.chunk: np.ndarray | None = None
-        self.index = 0
-        self.rejected = 0
         self.generator = torch.Generator().manual_seed(0)
+        self._seeded_for: int | None = None
+        self.chunk_times: deque[float] = deque(maxlen=1000)  # observation time (s) of each chunk requested
+        self._infer_lock = threading.Lock()  # a dropped request may still run while a fresh one starts
+
+    @property
+    def name(self) -> str:
+        return str(self.checkpoint)
+
+    def _infer(self, obs: Observation, committed: np.ndarray | None) -> np.ndarray:
+        cfg = self.policy.cfg
+        images = torch.from_numpy(np.stack([obs.images[c] for c in cfg.cameras])[None])
+        state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
+        prefix = None if committed is None else torch.from_numpy(committed.astype(np.float32))[None]
+        self.chunk_times.append(float(obs.t))
+        with self._infer_lock, torch.no_grad():
+            noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=self.generator)
+            chunk = sample_actions(self.policy, images, [obs.instruction], state, committed=prefix, noise=noise)
+        return chunk[0].numpy().astype(np.float64)
 
     def reset(self, scene: FoldingScene) -> None:
-        self.chunk, self.index, self.last = None, 0, scene.qpos()
-        # The flow's noise is drawn from the episode's seed, so an evaluation is reproducible.
-        self.generator = torch.Generator().manual_seed(int(scene.seed or 0))
+        """Start (or restart, after a human correction) from the scene's state: any chunk in flight is dropped."""
+        if self.executor is None:
+            low, high = scene.action_limits()
+            self.executor = ChunkExecutor(self._infer, self.mode, self.policy.cfg.horizon, low, high,
+                                          replan_every=self.replan_every, hz=scene.config.control_hz)
+        self.executor.reset()
+        self.last = scene.command.copy()
+        if scene.steps == 0 or scene.seed != self._seeded_for:
+            # The flow's noise is drawn from the episode's seed, so an evaluation is reproducible.
+            with self._infer_lock:
+                self.generator = torch.Generator().manual_seed(int(scene.seed or 0))
+            self._seeded_for = scene.seed
 
-    def action(self, scene: FoldingScene) -> np.ndarray:
-        if self.chunk is None or self.index >= self.replan_every:
-            obs = scene.observe()
-            images = torch.from_numpy(np.stack([obs.images[c] for c in self.policy.cfg.cameras])[None])
-            state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
-            cfg = self.policy.cfg
-            noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=self.generator)
-            chunk = sample_actions(self.policy, images, [obs.instruction], state, noise=noise)[0]
-            chunk = chunk.numpy().astype(np.float64)
-            if np.all(np.isfinite(chunk)):
-                self.chunk, self.index = chunk, 0
-            else:
-                self.rejected += 1  # keep executing the previous chunk (or hold) rather than send NaN
-                if self.chunk is None:
-                    return scene.qpos()
-        target = self.chunk[min(self.index, len(self.chunk) - 1)]
-        self.index += 1
-        step = self.joint_speed / scene.config.control_hz
-        joints = np.r_[0:6, 7:13]  # grippers may open or close at once
-        action = target.copy()
-        action[joints] = np.clip(target[joints], self.last[joints] - step, self.last[joints] + step)
-        self.last = action
-        return action
+    def action(self, scene: FoldingScene, observe: Callable[[], Observation] | None = None) -> np.ndarray:
+        if self.executor is None or self.last is None:
+            self.reset(scene)
+        target = self.executor.step(observe or scene.observe)
+        if target is None:  # the first chunk is still being computed: hold
+            return self.last.copy()
+        self.last = limit_rate(target, self.last, self.joint_speed / scene.config.control_hz)
+        return self.last.copy()
+
+    @property
+    def rejected(self) -> int:
+        return 0 if self.executor is None else self.executor.stats.rejected
+
+
+def load_policy(spec: str, scene_config, mode: str = "sync"):
+    """'expert', 'noisy-expert' (the expert with drifting joint errors) or a checkpoint folder."""
+    from hgdagger.experts.noisy import NAME, NoisyExpert
+
+    if spec == "expert":
+        return NoisyExpert(scene_config, sigma=0.0)
+    if spec == NAME:
+        return NoisyExpert(scene_config)
+    return PolicyController(Path(spec), mode=mode)

@@ -72,8 +72,10 @@ class FoldingExpert:
 
     def reset(self, scene: FoldingScene) -> None:
         """Take control from the scene's current state (any moment of an episode)."""
-        self.ik.set_joints(scene.qpos())
-        self.arms = {a: _Arm(pinch=scene.pinch(a), opening=scene.openings()[a], since=scene.t) for a in ARMS}
+        # Start from the joint targets last sent (not the measured pose), so taking over causes no jump.
+        self.ik.set_joints(scene.command)
+        self.arms = {a: _Arm(pinch=self.ik.pinch_pose(a)[0], opening=scene.openings()[a], since=scene.t)
+                     for a in ARMS}
 
     # -- deciding ------------------------------------------------------------------------------------------
     def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray, np.ndarray]]:

@@ -17,6 +17,7 @@ STATE_NAMES: tuple[str, ...] = tuple(
     f"{side}_{joint}" for side in ARMS for joint in (*ARM_JOINTS, "gripper")
 )
 GRIPPER_INDEX = {"left": 6, "right": 13}
+JOINT_INDEX = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12])  # the twelve arm joints, grippers left out
 # Reset pose of each arm (rad), gym-aloha's home keyframe, gripper open.
 HOME = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0, 1.0] * 2)
 

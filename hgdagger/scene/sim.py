@@ -204,6 +204,12 @@ class FoldingScene:
         o = self.openings()
         return np.concatenate([arm[:6], [o["left"]], arm[6:], [o["right"]]])
 
+    def action_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high), each (14,): the joints' ranges and [0, 1] for the grippers."""
+        c = self._require()
+        lo, hi = c.arm_lo, c.arm_hi
+        return (np.concatenate([lo[:6], [0.0], lo[6:], [0.0]]), np.concatenate([hi[:6], [1.0], hi[6:], [1.0]]))
+
     def cloth(self) -> np.ndarray:
         """(N, 3) cloth vertex positions, m (privileged state)."""
         return self._require().data.flexvert_xpos.copy()

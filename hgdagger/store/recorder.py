@@ -74,6 +74,13 @@ class Recorder:
         self._next_episode += 1
         return self._episode.index
 
+    def discard_episode(self) -> None:
+        """Forget the episode begun last, which must have no step yet (nothing of it was written)."""
+        if self._require().steps:
+            raise RuntimeError("an episode with steps must be ended with end_episode()")
+        self._episode = None
+        self._next_episode -= 1
+
     def add_step(self, observation, action: np.ndarray, gate: bool) -> None:
         """Log one control step; a frame is stored only when `gate` (the human was in control)."""
         t0 = time.perf_counter()

@@ -1,0 +1,71 @@
+"""`hgdagger collect`: the gated session without a browser, the simulated operator taking over.
+
+Runs as fast as the machine allows (not paced to real time). The policy's chunks run in the executor's
+`sync` mode by default, so a collection is reproducible from its seed; `rtc` runs inference on its thread
+as in the browser session.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from hgdagger.demos import schema_for
+from hgdagger.operators import GatingConfig, ScriptedOperator
+from hgdagger.policy_controller import load_policy
+from hgdagger.scene import FoldingScene, SceneConfig
+from hgdagger.session import Session
+from hgdagger.store import Dataset, Recorder
+
+
+def intervention_summary(table: dict[str, np.ndarray]) -> dict:
+    """The intervention metrics of one round's episode table (DESIGN.md, 'Intervention metrics')."""
+    steps, human = np.asarray(table["steps"]), np.asarray(table["human_steps"])
+    takeovers, first = np.asarray(table["takeovers"]), np.asarray(table["first_takeover_step"])
+    n = len(steps)
+    return {
+        "episodes": n,
+        "steps": int(steps.sum()),
+        "human_steps": int(human.sum()),
+        "intervention_rate": float(human.sum() / steps.sum()) if steps.sum() else 0.0,
+        "takeovers_per_episode": float(takeovers.mean()) if n else 0.0,
+        "episodes_with_takeover": float((takeovers > 0).mean()) if n else 0.0,
+        "success_rate": float(np.mean(table["success"])) if n else 0.0,
+        "mean_steps_to_first_takeover": float(first[first >= 0].mean()) if (first >= 0).any() else None,
+    }
+
+
+def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int, seed: int,
+            gating: GatingConfig | None = None, mode: str = "sync",
+            progress: Callable[[dict], None] | None = None) -> dict:
+    """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`."""
+    dataset = Dataset.open_or_create(path, schema_for(config))
+    controller = load_policy(policy, config, mode)
+    operator = ScriptedOperator(gating, scene_config=config)
+    scene = FoldingScene(config)
+    reasons: Counter[str] = Counter()
+    try:
+        recorder = Recorder(dataset, round_number, policy=controller.name)
+        session = Session(scene, controller, operator, recorder, seed=seed, round_number=round_number)
+        try:
+            while len(session.results) < episodes:
+                decision = operator.decide(scene, session.last_info, session.gate)
+                if decision == "take_over":
+                    session.take_over()
+                    reasons[operator.reason] += 1
+                elif decision == "release":
+                    session.release()
+                done = len(session.results)
+                session.tick()
+                if progress is not None and len(session.results) > done:
+                    progress(session.results[-1])
+        finally:
+            session.close()
+    finally:
+        scene.close()
+    summary = intervention_summary(dataset.episode_table(round_number))
+    return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
+            "takeover_reasons": dict(reasons), "round_totals": summary}

@@ -1,0 +1,116 @@
+"""The simulated operator: the closed-loop scripted expert plus a gating rule that plays the human.
+
+Every tick `decide(scene, info, gate)` looks at the state and says whether to take over or release. It takes
+over when the policy is off track, for the first of these reasons:
+
+- `stall`: the fold's progress has not risen by `stall_gain` for `stall_time` s;
+- `missed grasp`: a gripper has been commanded shut on nothing for `empty_grip_time` s;
+- `cloth dragged`: the corners the fold lays onto have moved more than `drift_limit` from their places
+  (the scripted expert never drags them by more than 5 mm; success allows 30 mm);
+- `cloth at the edge`: a cloth vertex is within `edge_margin` of the table's edge (about to leave it).
+
+Once in control (the expert drives from the robot's current pose, see FoldingExpert.reset), it releases
+after at least `min_control` s as soon as progress has risen by `recover_gain` since the take-over and the
+cloth is back within `drift_limit` (so a fold that went wrong near its end is finished by the operator), and
+after `max_control` s in any case.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.experts.folding import FoldingExpert
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.mjcf import ARMS, TABLE_HALF, TABLE_Y
+from hgdagger.scene.observation import GRIPPER_INDEX
+from hgdagger.scene.sim import FoldingScene, StepInfo
+
+CLOSED = 0.3  # a commanded opening below this is a closed gripper
+
+
+@dataclass(frozen=True, kw_only=True)
+class GatingConfig:
+    """Times in s, distances in m, progress gains in [0, 1]."""
+
+    stall_time: float = 3.0
+    stall_gain: float = 0.05
+    empty_grip_time: float = 1.0
+    drift_limit: float = 0.02
+    edge_margin: float = 0.03
+    min_control: float = 1.0
+    recover_gain: float = 0.1
+    max_control: float = 8.0
+
+    def __post_init__(self) -> None:
+        bad = [f.name for f in fields(self) if getattr(self, f.name) <= 0]
+        if bad:
+            raise UsageError(f"gating parameters must be positive: {', '.join(bad)}.")
+        if self.max_control < self.min_control:
+            raise UsageError("gating: max_control must be at least min_control.")
+
+
+class ScriptedOperator:
+    name = "scripted"
+
+    def __init__(self, config: GatingConfig | None = None, scene_config: SceneConfig | None = None) -> None:
+        self.config = config or GatingConfig()
+        self.expert = FoldingExpert(scene_config=scene_config)
+        self.reason = ""
+        self.start_episode()
+
+    def start_episode(self) -> None:
+        self._best, self._best_at = 0.0, 0.0
+        self._empty_since: dict[str, float | None] = dict.fromkeys(ARMS)
+        self._control_since, self._progress_at_takeover = 0.0, 0.0
+
+    # -- the human's hands -----------------------------------------------------------------------------------
+    def take_control(self, scene: FoldingScene) -> None:
+        self.expert.reset(scene)
+        self._control_since = scene.t
+        self._progress_at_takeover = scene.outcome().progress
+
+    def action(self, scene: FoldingScene) -> np.ndarray:
+        return self.expert.action(scene)
+
+    def release(self) -> None:
+        pass
+
+    # -- the human's judgement -------------------------------------------------------------------------------
+    def decide(self, scene: FoldingScene, info: StepInfo | None, gate: bool) -> str | None:
+        """'take_over', 'release' or None for the step about to be taken; `reason` says why."""
+        cfg, t = self.config, scene.t
+        progress = info.outcome.progress if info is not None else 0.0
+        if progress >= self._best + cfg.stall_gain or gate:
+            self._best, self._best_at = max(progress, self._best), t  # the clock runs while the policy drives
+        if gate:
+            drift = info.outcome.drift if info is not None else 0.0
+            recovered = progress >= self._progress_at_takeover + cfg.recover_gain and drift <= cfg.drift_limit
+            in_control = t - self._control_since
+            if in_control >= cfg.max_control - 1e-9 or (in_control >= cfg.min_control - 1e-9 and recovered):
+                self.reason = "recovered" if recovered else "time in control"
+                self._empty_since = dict.fromkeys(ARMS)
+                return "release"
+            return None
+        reason = None
+        for arm in ARMS:
+            empty = scene.command[GRIPPER_INDEX[arm]] < CLOSED and scene.held(arm) is None
+            since = self._empty_since[arm]
+            self._empty_since[arm] = (t if since is None else since) if empty else None
+            if empty and t - self._empty_since[arm] >= cfg.empty_grip_time - 1e-9:
+                reason = "missed grasp"
+        if t - self._best_at >= cfg.stall_time - 1e-9:
+            reason = "stall"
+        if info is not None and info.outcome.drift > cfg.drift_limit:
+            reason = "cloth dragged"
+        verts = scene.cloth()
+        hx, hy = TABLE_HALF
+        m = cfg.edge_margin
+        if np.any(np.abs(verts[:, 0]) > hx - m) or np.any(np.abs(verts[:, 1] - TABLE_Y) > hy - m):
+            reason = "cloth at the edge"
+        if reason is None:
+            return None
+        self.reason = reason
+        return "take_over"

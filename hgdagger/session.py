@@ -1,0 +1,200 @@
+"""The gated control loop of HG-DAgger (paper Sec. 3.4): a_exec = g·a_H + (1 − g)·a_θ.
+
+A `Session` owns the scene, the policy (its chunk executor inside), the operator and the recorder. Every
+state change is a plain method — `take_over`, `release`, `reset`, `mark_failure`, `close_round` — and
+`tick()` runs one control step, so the browser UI and the simulated operator drive the same code (from one
+thread: the UI queues its callbacks for the loop).
+
+Handover: on take-over the operator starts from the joint targets last sent, so the arm does not jump; on
+release the policy's stale chunk (and any inference in flight) is dropped and the policy restarts from a
+fresh observation, holding the pose until its first chunk arrives. Episodes end on success, time limit or
+blow-up (or `mark_failure` / `reset`), are logged by the recorder, and the next starts with the next seed and
+the policy in control. Only steps with g = 1 become frames; every episode gets a row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from hgdagger.scene.observation import Observation
+from hgdagger.scene.sim import FoldingScene, StepInfo
+from hgdagger.store.recorder import Recorder
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self, scene: FoldingScene) -> None: ...
+
+    def action(self, scene: FoldingScene, observe: Callable[[], Observation] | None = None) -> np.ndarray: ...
+
+
+class Operator(Protocol):
+    name: str
+
+    def take_control(self, scene: FoldingScene) -> None: ...
+
+    def action(self, scene: FoldingScene) -> np.ndarray: ...
+
+    def release(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class SessionStatus:
+    """What the live panel shows. Round totals include the round's earlier episodes and the current one."""
+
+    round: int | None
+    policy: str
+    operator: str
+    episode: int
+    seed: int
+    t: float
+    gate: bool
+    takeovers: int
+    round_episodes: int
+    round_takeovers: int
+    round_steps: int
+    round_human_steps: int
+    last_episode: str
+
+    @property
+    def intervention_rate(self) -> float:
+        return self.round_human_steps / self.round_steps if self.round_steps else 0.0
+
+
+class Session:
+    def __init__(self, scene: FoldingScene, policy: Policy, operator: Operator, recorder: Recorder | None = None,
+                 seed: int = 0, round_number: int | None = None) -> None:
+        self.scene, self.policy, self.operator, self.recorder = scene, policy, operator, recorder
+        self.round = round_number
+        self.gate = False
+        self.next_seed = seed
+        self.frame: Observation | None = None  # the last rendered observation (camera feeds)
+        self.last_info: StepInfo | None = None
+        self.last_episode = ""
+        self.results: list[dict] = []
+        self._episode = -1
+        self._takeovers = self._steps = self._human_steps = 0
+        self._round = {"episodes": 0, "takeovers": 0, "steps": 0, "human_steps": 0}
+        if recorder is not None and round_number is not None:
+            table = recorder.dataset.episode_table(round_number)
+            self._round = {"episodes": len(table["steps"]), "takeovers": int(np.sum(table["takeovers"])),
+                           "steps": int(np.sum(table["steps"])), "human_steps": int(np.sum(table["human_steps"]))}
+        self.start_episode()
+
+    # -- state changes -------------------------------------------------------------------------------------
+    def start_episode(self, seed: int | None = None) -> None:
+        seed = self.next_seed if seed is None else seed
+        self.next_seed = seed + 1
+        self.scene.reset(seed)
+        self.gate, self.last_info = False, None
+        self._takeovers = self._steps = self._human_steps = 0
+        self.policy.reset(self.scene)
+        if hasattr(self.operator, "start_episode"):
+            self.operator.start_episode()
+        self._episode = self.recorder.begin_episode(seed, self.scene.task.instruction) if self.recorder else \
+            self._episode + 1
+
+    def take_over(self) -> None:
+        if not self.gate:
+            self.operator.take_control(self.scene)
+            self.gate = True
+            self._takeovers += 1
+
+    def release(self) -> None:
+        if self.gate:
+            self.gate = False
+            self.operator.release()
+            self.policy.reset(self.scene)  # drop the stale chunk; infer afresh from the corrected state
+
+    def mark_failure(self) -> None:
+        """End the episode as failed (the operator judged it lost) and start the next."""
+        self._end(success=False, note="marked failed")
+        self.start_episode()
+
+    def reset(self) -> None:
+        """Abandon the episode (logged, not folded) and start the next seed."""
+        self._end(success=False, note="reset")
+        self.start_episode()
+
+    def close_round(self) -> int | None:
+        """End the running episode (logged, not folded), commit and stop recording; returns the round."""
+        if self.recorder is not None:
+            self._stop_recording("round closed")
+            self.start_episode()
+        return self.round
+
+    # -- the loop ------------------------------------------------------------------------------------------
+    def tick(self, render: bool = False) -> StepInfo:
+        """One control step; `render` also renders the cameras (for the feeds) if nothing else needed them."""
+        scene, obs = self.scene, None
+
+        def observe() -> Observation:
+            nonlocal obs
+            if obs is None:
+                obs = scene.observe()
+            return obs
+
+        if self.gate:
+            action = self.operator.action(scene)
+            observe()
+        else:
+            action = self.policy.action(scene, observe)
+        if render:
+            observe()
+        if self.recorder is not None:
+            self.recorder.add_step(obs if self.gate else None, action, self.gate)
+        self._steps += 1
+        self._human_steps += int(self.gate)
+        if obs is not None:
+            self.frame = obs
+        info = self.last_info = scene.step(action)
+        if info.done:
+            success = info.outcome.success and info.failure is None
+            self._end(success, note=f"folded at {info.t:.1f} s" if success else (info.failure or "failed"))
+            self.start_episode()
+        return info
+
+    def _end(self, success: bool, note: str) -> None:
+        duration = self.scene.t if success else self.scene.task.time_limit
+        row = {"seed": self.scene.seed, "steps": self._steps, "human_steps": self._human_steps,
+               "takeovers": self._takeovers, "success": success, "duration": duration}
+        if self.recorder is not None:
+            row = self.recorder.end_episode(success, duration)
+        self.results.append(row)
+        self.last_episode = f"episode {self._episode} (seed {self.scene.seed}): {note}"
+        r = self._round
+        r["episodes"] += 1
+        r["steps"], r["human_steps"] = r["steps"] + self._steps, r["human_steps"] + self._human_steps
+        r["takeovers"] += self._takeovers
+        self._takeovers = self._steps = self._human_steps = 0
+        if self.gate:
+            self.gate = False
+            self.operator.release()
+
+    def status(self) -> SessionStatus:
+        r = self._round
+        return SessionStatus(
+            round=self.round, policy=self.policy.name, operator=self.operator.name, episode=self._episode,
+            seed=int(self.scene.seed or 0), t=self.scene.t, gate=self.gate, takeovers=self._takeovers,
+            round_episodes=r["episodes"], round_takeovers=r["takeovers"] + self._takeovers,
+            round_steps=r["steps"] + self._steps, round_human_steps=r["human_steps"] + self._human_steps,
+            last_episode=self.last_episode,
+        )
+
+    def _stop_recording(self, note: str) -> None:
+        if self._steps:
+            self._end(success=False, note=note)
+        else:
+            self.recorder.discard_episode()  # begun, not a single step: it leaves no row
+        self.recorder.close()
+        self.recorder = None
+
+    def close(self) -> None:
+        """Log the running episode if it has steps, then commit what was recorded."""
+        if self.recorder is not None:
+            self._stop_recording("session closed")
