@@ -352,19 +352,36 @@ def import_lerobot(
 
 @app.command()
 def serve(
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path to record into.")] = "towel",
+    round_number: Annotated[int | None, typer.Option("--round", help="Round to record into (default: the open "
+                                                     "round after the demonstrations, else the next).")] = None,
+    policy: Annotated[str | None, typer.Option(help="Checkpoint folder, 'expert' or 'noisy-expert' (default: "
+                                               "the newest aggregated checkpoint, else noisy-expert).")] = None,
     host: Annotated[str, typer.Option(help="Address to listen on; only 127.0.0.1 is private.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port to listen on.")] = 8080,
     task: Annotated[str, typer.Option(help="Task name.")] = "towel",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
-    episodes: Annotated[int | None, typer.Option(min=1, help="Stop after this many episodes.")] = None,
+    image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
+                                                   "else 240x320).")] = None,
+    camera_fps: Annotated[float, typer.Option(help="Camera feed rate in the browser.")] = 25.0,
+    executor: Annotated[str, typer.Option(help="Chunk execution: rtc (default), naive or sync.")] = "rtc",
 ) -> None:
-    """Open the browser view of the folding scene (http://127.0.0.1:8080 by default)."""
-    from hgdagger.scene import get_task
+    """Open the operator UI (http://127.0.0.1:8080 by default): watch the policy, take over, release."""
+    from hgdagger.executor import MODES
 
-    get_task(task)
+    if executor not in MODES:
+        raise UsageError(f"unknown executor mode {executor!r}; use one of {', '.join(MODES)}.")
+    path = dataset_path(dataset)
+    config = _session_scene(task, image_size, path)
+    n = _session_round(round_number, path, config)
+    spec = _session_policy(policy, path)
+    from ui.app import ServeConfig
     from ui.app import serve as run  # the UI is imported only by this command
 
-    run(host=host, port=port, task=task, seed=seed, episodes=episodes)
+    note = "" if (path / "rounds" / "round_000").exists() else \
+        f"\nhgdagger: {path} has no demonstrations yet; `hgdagger demos --dataset {dataset}` records round 0."
+    run(ServeConfig(dataset=path, round=n, policy=spec, scene=config, host=host, port=port, seed=seed,
+                    camera_fps=camera_fps, executor=executor), note=note)
 
 
 @app.command()

@@ -77,6 +77,7 @@ class Session:
         self.last_info: StepInfo | None = None
         self.last_episode = ""
         self.results: list[dict] = []
+        self.instruction = scene.instruction  # applied from the next episode on (see set_instruction)
         self._episode = -1
         self._takeovers = self._steps = self._human_steps = 0
         self._round = {"episodes": 0, "takeovers": 0, "steps": 0, "human_steps": 0}
@@ -91,12 +92,13 @@ class Session:
         seed = self.next_seed if seed is None else seed
         self.next_seed = seed + 1
         self.scene.reset(seed)
+        self.scene.instruction = self.instruction
         self.gate, self.last_info = False, None
         self._takeovers = self._steps = self._human_steps = 0
         self.policy.reset(self.scene)
         if hasattr(self.operator, "start_episode"):
             self.operator.start_episode()
-        self._episode = self.recorder.begin_episode(seed, self.scene.task.instruction) if self.recorder else \
+        self._episode = self.recorder.begin_episode(seed, self.instruction) if self.recorder else \
             self._episode + 1
 
     def take_over(self) -> None:
@@ -110,6 +112,10 @@ class Session:
             self.gate = False
             self.operator.release()
             self.policy.reset(self.scene)  # drop the stale chunk; infer afresh from the corrected state
+
+    def set_instruction(self, text: str) -> None:
+        """Reword the instruction the policy gets and the episodes are recorded with, from the next episode."""
+        self.instruction = " ".join(text.split()) or self.scene.task.instruction
 
     def mark_failure(self) -> None:
         """End the episode as failed (the operator judged it lost) and start the next."""

@@ -1,23 +1,51 @@
-"""`hgdagger serve`: the browser view of the folding scene, at http://127.0.0.1:8080 by default.
+"""`hgdagger serve`: the browser operator, at http://127.0.0.1:8080 by default.
 
-This version shows the scripted expert folding towel after towel (the 3D scene and the three camera
-views, live); taking over from the browser comes with the gated session.
+One control loop (this thread) runs the gated session at the control rate, paced to real time: it runs the
+commands the browser queued, ticks the session, and every 1/`camera_fps` s sends the camera views and the 3D
+mirror; the live panels refresh at `PANEL_HZ`. Viser's own threads only queue commands.
 """
 
 from __future__ import annotations
 
+import queue
 import socket
 import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import viser
 
+from hgdagger.demos import schema_for
 from hgdagger.errors import UsageError
-from hgdagger.experts import FoldingExpert
+from hgdagger.operators import TeleopOperator
+from hgdagger.policy_controller import load_policy
 from hgdagger.scene import FoldingScene, SceneConfig
+from hgdagger.session import Session
+from hgdagger.store import Dataset, Recorder
+from ui.controls import ClientControls
+from ui.roles import OperatorRole
 from ui.scene_view import SceneView
 
-CAMERA_FPS = 25.0
+PANEL_HZ = 5.0
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    dataset: Path
+    round: int
+    policy: str  # 'expert', 'noisy-expert' or a checkpoint folder
+    scene: SceneConfig
+    host: str = "127.0.0.1"
+    port: int = 8080
+    seed: int = 0
+    camera_fps: float = 25.0
+    executor: str = "rtc"
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.camera_fps <= self.scene.control_hz:
+            raise UsageError(f"camera_fps must be between 1 and the control rate ({self.scene.control_hz:g} Hz).")
 
 
 def check_port(host: str, port: int) -> None:
@@ -30,50 +58,104 @@ def check_port(host: str, port: int) -> None:
                              "or stop the program using it.") from None
 
 
-def serve(host: str = "127.0.0.1", port: int = 8080, task: str = "towel", seed: int = 0,
-          episodes: int | None = None) -> None:
-    """Run the live view until interrupted (or for `episodes` episodes)."""
-    config = SceneConfig(task=task)
-    check_port(host, port)
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"warning: serving on {host}: the UI has no authentication; anyone who can reach this "
+class OperatorApp:
+    """The session, the viser server and one `ClientControls` per browser; `run()` is the control loop."""
+
+    def __init__(self, config: ServeConfig) -> None:
+        check_port(config.host, config.port)
+        self.config = config
+        dataset = Dataset.open_or_create(config.dataset, schema_for(config.scene))
+        policy = load_policy(config.policy, config.scene, mode=config.executor)
+        self.scene = FoldingScene(config.scene)
+        self.operator = TeleopOperator(config.scene)
+        recorder = Recorder(dataset, config.round, policy=policy.name)
+        self.session = Session(self.scene, policy, self.operator, recorder, seed=config.seed,
+                               round_number=config.round)
+        self.where = f"`{config.dataset}` round {config.round}"
+        self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        self.roles = OperatorRole()
+        self.controls: dict[int, ClientControls] = {}
+        self.server = viser.ViserServer(host=config.host, port=config.port, label="hgdagger")
+        self.server.gui.configure_theme(control_width="large")
+        self.view = SceneView(self.server, self.scene)
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self.ticks = 0
+        self.frames_sent = 0
+
+    @property
+    def url(self) -> str:
+        host = "localhost" if self.config.host == "127.0.0.1" else self.config.host
+        return f"http://{host}:{self.server.get_port()}"
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        controls = ClientControls(client, self.commands, self.where, self.session.instruction)
+        self.controls[client.client_id] = controls
+        operator = self.roles.connect(client.client_id)
+        self.commands.put(lambda s: controls.set_operator(operator, self.operator.poses(self.scene)))
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        self.controls.pop(client.client_id, None)
+        promoted = self.roles.disconnect(client.client_id)
+        if promoted is not None and promoted in self.controls:
+            controls = self.controls[promoted]
+            self.commands.put(lambda s: controls.set_operator(True, self.operator.poses(self.scene)))
+
+    def step(self, render: bool) -> None:
+        """Run the queued commands, one tick, and the view when `render`."""
+        while True:
+            try:
+                self.commands.get_nowait()(self.session)
+            except queue.Empty:
+                break
+        self.session.tick(render=render)
+        self.ticks += 1
+        if render and self.session.frame is not None:
+            self.view.update(self.scene, self.session.frame.images)
+            self.frames_sent += 1
+
+    def refresh_panels(self) -> None:
+        status = self.session.status()
+        poses = self.operator.poses(self.scene)
+        for controls in list(self.controls.values()):
+            controls.update(status, self.roles.holder, poses)
+
+    def run(self, seconds: float | None = None) -> None:
+        """The control loop, paced to real time, until interrupted (or for `seconds` of wall time)."""
+        dt = 1.0 / self.config.scene.control_hz
+        frame_every = max(1, round(self.config.scene.control_hz / self.config.camera_fps))
+        panel_every = max(1, round(self.config.scene.control_hz / PANEL_HZ))
+        start = next_tick = time.perf_counter()
+        while seconds is None or time.perf_counter() - start < seconds:
+            self.step(render=self.ticks % frame_every == 0)
+            if self.ticks % panel_every == 0:
+                self.refresh_panels()
+            next_tick += dt
+            lag = next_tick - time.perf_counter()
+            if lag > 0:
+                time.sleep(lag)
+            elif lag < -0.25:  # far behind (e.g. a stall): carry on from now rather than rush to catch up
+                next_tick = time.perf_counter()
+
+    def close(self) -> None:
+        self.server.stop()
+        self.session.close()
+        self.scene.close()
+
+
+def serve(config: ServeConfig, note: str = "") -> None:
+    """Open the operator UI and run until Ctrl+C; what was recorded is committed on the way out."""
+    if config.host not in LOOPBACK:
+        print(f"warning: serving on {config.host}: the UI has no authentication; anyone who can reach this "
               "address can watch and control the robot.", file=sys.stderr)
-    scene = FoldingScene(config)
-    scene.reset(seed)
-    server = viser.ViserServer(host=host, port=port, label="hgdagger")
-    status = server.gui.add_markdown("starting")
-    view = SceneView(server, scene)
-    expert = FoldingExpert(scene_config=config)
-    print(f"hgdagger: open http://{'localhost' if host == '127.0.0.1' else host}:{server.get_port()} "
-          "(Ctrl+C stops)", flush=True)
-    dt = 1.0 / config.control_hz
-    episode = 0
+    app = OperatorApp(config)
+    print(f"hgdagger: open {app.url}  (policy {app.session.policy.name}; recording into round {config.round} of "
+          f"{config.dataset}; Ctrl+C stops){note}", flush=True)
     try:
-        while episodes is None or episode < episodes:
-            scene.reset(seed + episode)
-            if not view.matches(scene):
-                view.remove()
-                view = SceneView(server, scene)
-            expert.reset(scene)
-            status.content = f"**episode {episode}** (seed {seed + episode}): the expert folds"
-            next_tick, next_frame = time.perf_counter(), 0.0
-            while True:
-                info = scene.step(expert.action(scene))
-                images = None
-                if scene.t >= next_frame:
-                    images = scene.observe().images
-                    next_frame = scene.t + 1.0 / CAMERA_FPS
-                view.update(scene, images)
-                next_tick += dt
-                time.sleep(max(0.0, next_tick - time.perf_counter()))
-                if info.done:
-                    break
-            result = "folded" if info.outcome.success else f"failed ({info.failure})"
-            status.content = f"**episode {episode}**: {result} at {info.t:.1f} s"
-            episode += 1
-            time.sleep(1.0)
+        app.run()
     except KeyboardInterrupt:
         pass
     finally:
-        server.stop()
-        scene.close()
+        app.close()
+        print(f"hgdagger: round {config.round} of {config.dataset} committed "
+              f"({app.session.status().round_human_steps} human steps in the round)", flush=True)

@@ -1,4 +1,8 @@
-"""Mirror of the MuJoCo scene in viser: robot links through mjviser, the cloth as one mesh, camera feeds."""
+"""Mirror of the MuJoCo scene in viser: robot links through mjviser, the cloth as one mesh, camera feeds.
+
+Every cloth size of the scene is its own compiled model, but they share the robot's bodies and the cloth's
+vertex layout, so one view built for the first model mirrors them all.
+"""
 
 from __future__ import annotations
 
@@ -11,11 +15,10 @@ from hgdagger.scene import FoldingScene
 
 
 class SceneView:
-    """Builds the 3D scene and the camera images for one model; `update(scene)` refreshes them."""
+    """Builds the 3D scene and the camera images; `update(scene, images)` refreshes them (for every client)."""
 
     def __init__(self, server: viser.ViserServer, scene: FoldingScene) -> None:
         self.server = server
-        self.model = scene.model
         self.mirror = ViserMujocoScene(server, scene.model, num_envs=1)
         self.mirror.camera_tracking_enabled = False
         faces = scene.cloth_faces()
@@ -25,15 +28,13 @@ class SceneView:
             color=tuple(int(c) for c in rgba), side="double", flat_shading=False,
         )
         obs = scene.observe()
-        with server.gui.add_folder("Cameras"):
+        server.initial_camera.position = (0.0, -0.45, 0.85)
+        server.initial_camera.look_at = (0.0, 0.55, 0.05)
+        with server.gui.add_folder("Cameras", order=10):
             self.images = {
                 name: server.gui.add_image(image, label=name, format="jpeg", jpeg_quality=80)
                 for name, image in obs.images.items()
             }
-
-    def matches(self, scene: FoldingScene) -> bool:
-        """Whether this view was built for the scene's current model (each cloth size is its own model)."""
-        return scene.model is self.model
 
     def update(self, scene: FoldingScene, images: dict[str, np.ndarray] | None) -> None:
         with self.server.atomic():
@@ -44,8 +45,3 @@ class SceneView:
                 for name, image in images.items():
                     self.images[name].image = image
         self.server.flush()
-
-    def remove(self) -> None:
-        self.cloth.remove()
-        for handle in self.images.values():
-            handle.remove()

@@ -70,6 +70,7 @@ class FoldingScene:
     def __init__(self, config: SceneConfig | None = None) -> None:
         self.config = config or SceneConfig()
         self.task = get_task(self.config.task)
+        self.instruction = self.task.instruction  # what the policy is told (an operator may reword it)
         j = self.config.size_jitter
         self.scales = tuple(np.linspace(1 - j, 1 + j, SCALES)) if j > 0 else (1.0,)
         self._compiled: dict[int, _Compiled] = {}
@@ -240,7 +241,7 @@ class FoldingScene:
         if c.cameras is None:
             cfg = self.config
             c.cameras = Cameras(c.model, cfg.cameras, cfg.image_height, cfg.image_width)
-        return Observation(c.cameras.render(c.data), self.qpos(), self.task.instruction, self.t)
+        return Observation(c.cameras.render(c.data), self.qpos(), self.instruction, self.t)
 
     def close(self) -> None:
         for c in self._compiled.values():
