@@ -309,8 +309,14 @@ def bench_executor(seconds: float = 6.0) -> dict:
     return out
 
 
+def bench_session(seconds: float = 20.0) -> dict:
+    from hgdagger.bench_session import bench_session as run  # needs the UI and a browser
+
+    return run(seconds)
+
+
 BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store, "policy": bench_policy,
-                                              "executor": bench_executor}
+                                              "executor": bench_executor, "session": bench_session}
 
 
 def run_benchmark(name: str, seconds: float | None = None) -> dict:

@@ -386,7 +386,7 @@ def serve(
 
 @app.command()
 def bench(
-    name: Annotated[str, typer.Argument(help="Benchmark name: sim, store, policy, executor.")],
+    name: Annotated[str, typer.Argument(help="Benchmark name: sim, store, policy, executor, session.")],
     seconds: Annotated[float | None, typer.Option(min=0.5, help="Simulated seconds to measure over.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:

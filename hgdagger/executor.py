@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -39,7 +40,7 @@ class ExecutorStats:
     chunks: int = 0
     rejected: int = 0
     clamped: int = 0
-    reasons: list[str] = field(default_factory=list)
+    reasons: deque[str] = field(default_factory=lambda: deque(maxlen=1000))  # the latest
     delays: list[int] = field(default_factory=list)  # ticks between a request and its chunk's arrival
     switch_jumps: list[float] = field(default_factory=list)  # max |a_t - a_{t-1}| at each chunk switch
 
@@ -78,12 +79,13 @@ class ChunkExecutor:
         clipped = np.clip(chunk, self.low, self.high)
         if not np.array_equal(clipped, chunk):
             self.stats.clamped += 1
-            self._note(f"clamped {int((clipped != chunk).sum())} out-of-range action values to the joint limits")
+            self._note(f"clamped {int((clipped != chunk).sum())} out-of-range action values to the joint limits",
+                       logging.INFO)
         return clipped
 
-    def _note(self, reason: str) -> None:
+    def _note(self, reason: str, level: int = logging.WARNING) -> None:
         self.stats.reasons.append(reason)
-        log.warning("executor: %s", reason)
+        log.log(level, "executor: %s", reason)
 
     def _request(self, obs) -> None:
         if callable(obs):  # rendered only now, on the control thread, when a chunk is really requested

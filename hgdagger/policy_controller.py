@@ -101,4 +101,6 @@ def load_policy(spec: str, scene_config, mode: str = "sync"):
         return NoisyExpert(scene_config, sigma=0.0)
     if spec == NAME:
         return NoisyExpert(scene_config)
-    return PolicyController(Path(spec), mode=mode)
+    # Threaded (live) execution replans every 10 ticks: the committed prefix covers the latency, and the
+    # inference thread leaves the control loop and the browser their share of a small machine.
+    return PolicyController(Path(spec), mode=mode, replan_every=5 if mode == "sync" else 10)

@@ -36,7 +36,8 @@ def checkpoint(tmp_path_factory):
     """A real tiny policy (random weights) whose actions stay near the home pose."""
     torch.manual_seed(0)
     policy = VLAPolicy(get_preset("tiny"))
-    policy.set_normalisation(HOME, np.full(14, 0.05), HOME, np.full(14, 0.05))
+    mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)  # grippers mostly open, inside their range
+    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
     path = tmp_path_factory.mktemp("ckpt") / "tiny"
     save_checkpoint(policy, path)
     return path

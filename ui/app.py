@@ -41,11 +41,14 @@ class ServeConfig:
     port: int = 8080
     seed: int = 0
     camera_fps: float = 25.0
+    scene_fps: float = 10.0  # the 3D mirror; without a GPU each of its frames costs the browser most
     executor: str = "rtc"
 
     def __post_init__(self) -> None:
-        if not 1.0 <= self.camera_fps <= self.scene.control_hz:
-            raise UsageError(f"camera_fps must be between 1 and the control rate ({self.scene.control_hz:g} Hz).")
+        for name in ("camera_fps", "scene_fps"):
+            if not 1.0 <= getattr(self, name) <= self.scene.control_hz:
+                raise UsageError(f"{name.replace('_', '-')} must be between 1 and the control rate "
+                                 f"({self.scene.control_hz:g} Hz).")
 
 
 def check_port(host: str, port: int) -> None:
@@ -76,7 +79,7 @@ class OperatorApp:
         self.roles = OperatorRole()
         self.controls: dict[int, ClientControls] = {}
         self.server = viser.ViserServer(host=config.host, port=config.port, label="hgdagger")
-        self.server.gui.configure_theme(control_width="large")
+        self.server.gui.configure_theme(control_layout="fixed", control_width="large")
         self.view = SceneView(self.server, self.scene)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
@@ -101,8 +104,8 @@ class OperatorApp:
             controls = self.controls[promoted]
             self.commands.put(lambda s: controls.set_operator(True, self.operator.poses(self.scene)))
 
-    def step(self, render: bool) -> None:
-        """Run the queued commands, one tick, and the view when `render`."""
+    def step(self, render: bool, mirror: bool = True) -> None:
+        """Run the queued commands, one tick, the camera feeds when `render`, the 3D mirror when `mirror`."""
         while True:
             try:
                 self.commands.get_nowait()(self.session)
@@ -110,9 +113,10 @@ class OperatorApp:
                 break
         self.session.tick(render=render)
         self.ticks += 1
-        if render and self.session.frame is not None:
-            self.view.update(self.scene, self.session.frame.images)
-            self.frames_sent += 1
+        images = self.session.frame.images if render and self.session.frame is not None else None
+        if images is not None or mirror:
+            self.view.update(self.scene, images, mirror)
+            self.frames_sent += images is not None
 
     def refresh_panels(self) -> None:
         status = self.session.status()
@@ -124,10 +128,11 @@ class OperatorApp:
         """The control loop, paced to real time, until interrupted (or for `seconds` of wall time)."""
         dt = 1.0 / self.config.scene.control_hz
         frame_every = max(1, round(self.config.scene.control_hz / self.config.camera_fps))
+        mirror_every = max(1, round(self.config.scene.control_hz / self.config.scene_fps))
         panel_every = max(1, round(self.config.scene.control_hz / PANEL_HZ))
         start = next_tick = time.perf_counter()
         while seconds is None or time.perf_counter() - start < seconds:
-            self.step(render=self.ticks % frame_every == 0)
+            self.step(render=self.ticks % frame_every == 0, mirror=self.ticks % mirror_every == 0)
             if self.ticks % panel_every == 0:
                 self.refresh_panels()
             next_tick += dt

@@ -1,0 +1,155 @@
+"""The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds,
+Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches,
+and the dataset holds exactly the gated frames. HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
+
+import os
+import shutil
+import threading
+import time
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from hgdagger.scene import SceneConfig
+from hgdagger.scene.observation import HOME
+from hgdagger.store import Dataset
+from policy import VLAPolicy, get_preset
+from policy.checkpoint import save_checkpoint
+from ui.app import OperatorApp, ServeConfig
+
+CHROMIUM = shutil.which("chromium")
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is a prerequisite (see README)")
+ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
+
+
+def wait_for(predicate, timeout=30.0, what="condition"):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def rotation(wxyz) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, np.asarray(wxyz, float))
+    return m.reshape(3, 3)
+
+
+def project(camera, point) -> np.ndarray:
+    """Pixel of a world point in the client's canvas (viser cameras: OpenCV convention, P_world = R p + t)."""
+    p = rotation(camera.wxyz).T @ (np.asarray(point) - camera.position)
+    f = (camera.image_height / 2) / np.tan(camera.fov / 2)
+    return np.array([camera.image_width / 2 + f * p[0] / p[2], camera.image_height / 2 + f * p[1] / p[2]])
+
+
+@pytest.fixture
+def app(tmp_path):
+    torch.manual_seed(0)
+    policy = VLAPolicy(get_preset("tiny"))  # a real tiny policy (random weights) that stays near home
+    mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)  # grippers mostly open, inside their range
+    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
+    save_checkpoint(policy, tmp_path / "ckpt")
+    holder, stop = {}, threading.Event()
+
+    def run():  # the app is built and run on one thread (its renderer's GL context lives there)
+        a = OperatorApp(ServeConfig(dataset=tmp_path / "towel", round=1, policy=str(tmp_path / "ckpt"),
+                                    scene=SceneConfig(), port=0, seed=50))
+        holder["app"] = a
+        try:
+            while not stop.is_set():
+                a.run(seconds=0.5)
+        finally:
+            a.close()
+            holder["closed"] = True
+
+    def shutdown():
+        stop.set()
+        thread.join(timeout=60)
+        assert holder.get("closed"), "the app did not close"
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    wait_for(lambda: "app" in holder, 120, "the app to start")
+    holder["app"].shutdown = shutdown
+    yield holder["app"]
+    if not holder.get("closed"):
+        shutdown()
+
+
+def test_operator_ui_end_to_end(app, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    url = f"http://127.0.0.1:{app.server.get_port()}"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(url)
+        page.wait_for_selector("#hgdagger-control", timeout=90_000)
+        client = next(iter(app.server.get_clients().values()))
+        wait_for(lambda: app.controls[client.client_id].gizmos, what="the operator's gizmos")
+
+        # The three camera views (one stacked feed: top, left_wrist, right_wrist), updating.
+        label = " · ".join(app.view.cameras)
+        assert label == "top · left_wrist · right_wrist" and page.get_by_text(label).is_visible()
+        feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => [e.src, e.naturalHeight, e.naturalWidth])"
+        seen = set()
+        end = time.time() + 3
+        while time.time() < end:
+            (src, height, width), = page.eval_on_selector_all("img", feeds)
+            seen.add(src)
+            time.sleep(0.02)
+        assert (height, width) == (3 * 240, 320) and len(seen) >= 10, (height, width, len(seen))
+
+        # A second client only watches.
+        watcher = browser.new_page(viewport={"width": 1000, "height": 700})
+        watcher.goto(url)
+        watcher.wait_for_selector("text=Watching", timeout=60_000)
+        assert watcher.get_by_role("button", name="Take over (T)").is_disabled()
+        watcher.get_by_role("button", name="Take over (T)").click(force=True)
+        time.sleep(0.5)
+        assert not app.session.gate
+
+        page.get_by_role("button", name="Reset (N)").click()  # a fresh episode, 20 s ahead
+        wait_for(lambda: app.session.status().t < 1.0, what="the reset")
+        page.get_by_role("button", name="Take over (T)").click()
+        wait_for(lambda: app.session.gate, 10, "the gate to flip")
+        page.wait_for_selector("#hgdagger-control[data-gate='1']", timeout=10_000)
+
+        # Drag the left gizmo along its first axis (the gripper's x points down): the target and the arm follow.
+        gizmo = app.controls[client.client_id].gizmos["left"]
+        centre, axis = np.array(gizmo.position), rotation(gizmo.wxyz)[:, 0]
+        start_pinch = app.scene.pinch("left")
+        a, b = project(client.camera, centre), project(client.camera, centre + axis * 0.06)
+        direction = (b - a) / np.linalg.norm(b - a)
+        page.mouse.move(*b)
+        page.mouse.down()
+        for k in range(1, 9):
+            page.mouse.move(*(b + direction * 5 * k))
+        page.mouse.up()
+        wait_for(lambda: np.linalg.norm(app.operator.targets["left"].position - centre) > 0.02, 10, "the target")
+        target = app.operator.targets["left"].position.copy()
+        wait_for(lambda: np.linalg.norm(app.scene.pinch("left") - start_pinch) > 0.02, 10, "the arm to move")
+        moved = app.scene.pinch("left") - start_pinch
+        assert np.dot(moved, target - centre) > 0  # towards the dragged target
+        page.screenshot(path=str(tmp_path / "operator-ui.png"))
+        if os.environ.get("HGDAGGER_SCREENSHOT"):
+            shutil.copy(tmp_path / "operator-ui.png", os.environ["HGDAGGER_SCREENSHOT"])
+
+        page.keyboard.press("r")  # Release, by its hotkey
+        wait_for(lambda: not app.session.gate, 10, "the release")
+        page.wait_for_selector("#hgdagger-control[data-gate='0']", timeout=10_000)
+        human = app.session.status().round_human_steps
+        browser.close()
+
+    app.shutdown()  # closing the app commits the round
+    dataset = Dataset.open(app.config.dataset)
+    table = dataset.episode_table(1)
+    reader = dataset.reader(1)
+    assert reader.frames == int(table["human_steps"].sum()) == human > 0
+    assert int(table["takeovers"].sum()) == len(reader.segments()) == 1
+    actions = reader.read("action")
+    assert np.ptp(actions[:, :6], axis=0).max() > 0.05  # the recorded frames carry the dragged arm's motion
