@@ -51,7 +51,10 @@ def eval_(
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
-    """Run headless episodes; report success rate and mean completion time (failures count as the limit)."""
+    """Run headless episodes; report success rate and mean completion time (failures count as the limit).
+
+    A checkpoint's results are also kept in its folder (evaluations.json), where `hgdagger report` finds them.
+    """
     from rich.progress import Progress
 
     from hgdagger.evaluate import evaluate
@@ -77,6 +80,10 @@ def eval_(
         summary = evaluate(config, make, episodes, seed, perturb, progress=lambda r: bar.advance(job))
     result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
               **summary.to_dict()}
+    if policy != "expert":
+        from hgdagger.rounds import save_evaluation
+
+        save_evaluation(Path(policy), result)
 
     def render(r: dict) -> None:
         print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "
@@ -299,6 +306,127 @@ def train_cmd(
     _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
                                            f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
                                            f"checkpoint {r['checkpoint']}"))
+
+
+@app.command()
+def aggregate(
+    round_number: Annotated[int, typer.Option("--round", min=0, help="The round to seal and train through.")],
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
+    preset: Annotated[str, typer.Option(help="Policy preset for a fresh policy (round 0 or --from-scratch).")] = "tiny",
+    steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 1000,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per step (per process).")] = 8,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
+    from_scratch: Annotated[bool, typer.Option(help="Train a fresh policy instead of continuing round N-1's.")] = False,
+    intervention_weight: Annotated[float, typer.Option(help="Draw each intervention frame this many times as "
+                                                       "often as a demonstration frame (IWR); 1 = plain.")] = 1.0,
+    overwrite: Annotated[bool, typer.Option(help="Train round N's checkpoint again if it exists.")] = False,
+    nproc: Annotated[int, typer.Option(min=1, help="Processes (GPUs) to train on, through torchrun.")] = 1,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """Seal round N, aggregate rounds 0..N (D <- D ∪ D_int) and post-train: checkpoints/<dataset>/round_NNN/."""
+    import os
+
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from hgdagger.rounds import aggregate as run
+    from hgdagger.rounds import round_checkpoint
+
+    path = dataset_path(dataset)
+    if nproc > 1 and "WORLD_SIZE" not in os.environ:
+        from hgdagger.rounds import _check_rounds
+        from hgdagger.store import Dataset
+
+        ds = Dataset.open(path)
+        _check_rounds(ds, path, round_number)
+        for k in range(round_number + 1):  # sealed here, once, before the ranks start
+            if ds.info(k).status == "open":
+                ds.seal(k)
+        args, skip = [], False
+        for a in sys.argv[1:]:  # the same command, each rank in one process
+            if not skip and a != "--nproc" and not a.startswith("--nproc="):
+                args.append(a)
+            skip = a == "--nproc"
+        os.execvp("torchrun", ["torchrun", f"--nproc-per-node={nproc}", "-m", "hgdagger.cli", *args])
+    out = round_checkpoint(path, round_number)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
+        job = bar.add_task(f"aggregate rounds 0..{round_number} -> {out}", total=steps, loss=float("nan"))
+        result = run(path, round_number, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
+                     from_scratch=from_scratch, intervention_weight=intervention_weight, overwrite=overwrite,
+                     progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
+    _emit(result, as_json, lambda r: print(
+        f"round {r['round']}: sealed {r['sealed'] or 'nothing new'}; trained {r['steps']} steps on {r['frames']} "
+        f"frames of rounds 0..{r['round']} (loss {r['first_loss']:.4f} -> {r['last_loss']:.4f}) from "
+        f"{r['parent'] or 'a fresh policy'}; checkpoint {r['checkpoint']}"))
+
+
+@app.command()
+def report(
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
+    out: Annotated[Path | None, typer.Option(help="Folder for the plots and report.html "
+                                             "(default reports/<dataset>).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the per-round figures as JSON.")] = False,
+) -> None:
+    """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
+    from hgdagger.report import COLUMNS, cell, round_report, write_report
+
+    path = dataset_path(dataset)
+    rows = round_report(path)
+    files = write_report(path, rows, out or Path("reports") / path.name)
+    result = {"dataset": str(path), "rounds": rows, "files": {k: str(v) for k, v in files.items()}}
+
+    def render(r: dict) -> None:
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title=f"{r['dataset']}: DAgger rounds")
+        for _, title, _ in COLUMNS:
+            table.add_column(title, justify="right")
+        for row in r["rounds"]:
+            table.add_row(*(cell(row, k, f) for k, _, f in COLUMNS))
+        Console().print(table)
+        print(f"plots and page: {r['files']['html']}")
+
+    _emit(result, as_json, render)
+
+
+@app.command()
+def experiment(
+    rounds: Annotated[int, typer.Option(min=1, help="DAgger rounds after the demonstrations.")] = 4,
+    episodes_per_round: Annotated[int, typer.Option(min=1, help="Episodes collected per round.")] = 20,
+    demo_episodes: Annotated[int, typer.Option(min=1, help="Expert demonstrations (round 0).")] = 60,
+    bc_steps: Annotated[int, typer.Option(min=1, help="Training steps of round 0 (behaviour cloning).")] = 6000,
+    round_steps: Annotated[int, typer.Option(min=1, help="Training steps of each later round.")] = 1500,
+    batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
+    eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round.")] = 20,
+    eval_seed: Annotated[int, typer.Option(min=0, help="First held-out evaluation seed.")] = 5000,
+    intervention_weight: Annotated[float, typer.Option(help="IWR weight of intervention frames.")] = 1.0,
+    baseline: Annotated[bool, typer.Option(help="Also train the BC baseline at equal expert frames.")] = True,
+    dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "experiment",
+    image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+) -> None:
+    """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
+    from hgdagger.experiment import ExperimentConfig, run_experiment
+
+    cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
+                           episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
+                           batch_size=batch_size, eval_episodes=eval_episodes, eval_seed=eval_seed,
+                           intervention_weight=intervention_weight, baseline=baseline,
+                           image_size=_image_size(image_size))
+    result = run_experiment(cfg, say=(lambda m: print(m, file=sys.stderr)) if as_json else print)
+
+    def render(r: dict) -> None:
+        for row in r["rounds"]:
+            rate = "–" if row["intervention_rate"] is None else f"{row['intervention_rate']:.1%}"
+            ok = "–" if row["autonomous_success"] is None else f"{row['autonomous_success']:.0%}"
+            print(f"round {row['round']}: intervention rate {rate}, autonomous success {ok}")
+        if "bc_baseline" in r:
+            print(f"BC baseline ({r['bc_baseline']['frames']} expert frames): "
+                  f"autonomous success {r['bc_baseline']['autonomous_success']:.0%}")
+        print(f"report: {r['files']['html']} ({r['wall_seconds']:.0f} s)")
+
+    _emit(result, as_json, render)
 
 
 export_app = typer.Typer(help="Write a dataset in another format.", no_args_is_help=True)

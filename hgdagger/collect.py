@@ -11,31 +11,13 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from hgdagger.demos import schema_for
 from hgdagger.operators import GatingConfig, ScriptedOperator
 from hgdagger.policy_controller import load_policy
+from hgdagger.report import intervention_summary
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
-
-
-def intervention_summary(table: dict[str, np.ndarray]) -> dict:
-    """The intervention metrics of one round's episode table (DESIGN.md, 'Intervention metrics')."""
-    steps, human = np.asarray(table["steps"]), np.asarray(table["human_steps"])
-    takeovers, first = np.asarray(table["takeovers"]), np.asarray(table["first_takeover_step"])
-    n = len(steps)
-    return {
-        "episodes": n,
-        "steps": int(steps.sum()),
-        "human_steps": int(human.sum()),
-        "intervention_rate": float(human.sum() / steps.sum()) if steps.sum() else 0.0,
-        "takeovers_per_episode": float(takeovers.mean()) if n else 0.0,
-        "episodes_with_takeover": float((takeovers > 0).mean()) if n else 0.0,
-        "success_rate": float(np.mean(table["success"])) if n else 0.0,
-        "mean_steps_to_first_takeover": float(first[first >= 0].mean()) if (first >= 0).any() else None,
-    }
 
 
 def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int, seed: int,
@@ -66,6 +48,6 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
             session.close()
     finally:
         scene.close()
-    summary = intervention_summary(dataset.episode_table(round_number))
+    summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
             "takeover_reasons": dict(reasons), "round_totals": summary}

@@ -39,7 +39,6 @@ class PolicyController:
         if not (checkpoint / "model.safetensors").exists():
             raise UsageError(f"no checkpoint at {checkpoint} (model.safetensors is missing); train one with "
                              "`hgdagger train` or `hgdagger aggregate`.")
-        torch.set_grad_enabled(False)
         self.checkpoint = checkpoint
         self.policy = load_checkpoint(checkpoint)
         self.mode, self.replan_every, self.joint_speed = mode, replan_every, joint_speed

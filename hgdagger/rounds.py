@@ -6,9 +6,12 @@ directory), one per aggregated round.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
+from hgdagger.errors import UsageError
 from hgdagger.store import Dataset
+from hgdagger.store.schema import read_json, write_json
 
 
 def checkpoint_root(dataset: Path) -> Path:
@@ -32,3 +35,84 @@ def collection_round(dataset: Dataset) -> int:
     if rounds and rounds[-1] >= 1 and dataset.info(rounds[-1]).status == "open":
         return rounds[-1]
     return max([0, *rounds]) + 1
+
+
+EVALUATIONS = "evaluations.json"
+
+
+def save_evaluation(checkpoint: Path, result: dict) -> None:
+    """Keep an `eval` summary (without its per-episode list) in the checkpoint's folder, newest last."""
+    path = checkpoint / EVALUATIONS
+    kept = read_json(path, "evaluation log") if path.exists() else []
+    summary = {k: v for k, v in result.items() if k != "results"}
+    summary["evaluated"] = time.time()
+    write_json(path, [*kept, summary])
+
+
+def load_evaluation(checkpoint: Path) -> dict | None:
+    """The newest plain evaluation (no crumple, no perturbation) of a checkpoint, or None."""
+    path = checkpoint / EVALUATIONS
+    kept = read_json(path, "evaluation log") if path.exists() else []
+    plain = [e for e in kept if not e["crumple"] and not e["perturb"]]
+    return plain[-1] if plain else None
+
+
+def _check_rounds(ds: Dataset, path: Path, n: int) -> None:
+    rounds = ds.rounds()
+    missing = [k for k in range(n + 1) if k not in rounds]
+    if missing:
+        first = missing[0]
+        how = "record demonstrations with `hgdagger demos`" if first == 0 else \
+            f"collect it with `hgdagger collect --round {first}` or `hgdagger serve --round {first}`"
+        raise UsageError(f"round {first} of {path} does not exist (rounds: "
+                         f"{', '.join(map(str, rounds)) or 'none'}); {how}.")
+    if ds.info(n).frames == 0:
+        raise UsageError(f"round {n} of {path} holds no frames (no takeovers were recorded); collect more "
+                         "episodes into it before aggregating.")
+    for k in range(n + 1):
+        info = ds.info(k)
+        if info.status != "sealed":
+            continue
+        try:
+            same = ds.content_hash(k) == info.hash
+        except Exception as e:  # noqa: BLE001 - a chunk that no longer decodes
+            raise UsageError(f"round {k} of {path} changed after it was sealed and no longer reads ({e}); "
+                             "restore it from a copy; `hgdagger dataset verify` says more.") from None
+        if not same:
+            raise UsageError(f"round {k} of {path} changed after it was sealed (content hash mismatch: "
+                             f"{info.hash[:12]} recorded); restore it from a copy; `hgdagger dataset verify` says "
+                             "more.")
+
+
+def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8, lr: float = 3e-4,
+              from_scratch: bool = False, intervention_weight: float = 1.0, overwrite: bool = False,
+              progress=None) -> dict:
+    """Seal round `n` (and any open round before it), train on rounds 0..n (D <- D ∪ D_int) from the round n-1
+    checkpoint (or a fresh `preset` with `from_scratch`, or for round 0), into `round_checkpoint(path, n)`.
+
+    `intervention_weight` scales how often each intervention frame (rounds >= 1) is drawn relative to a
+    demonstration frame (intervention-weighted regression, as in Sirius/IWR); 1 is plain aggregation.
+    """
+    from hgdagger.training import train_on_rounds  # torch is imported only when training
+
+    if intervention_weight <= 0:
+        raise UsageError(f"--intervention-weight must be positive, not {intervention_weight}.")
+    ds = Dataset.open(path)
+    _check_rounds(ds, path, n)
+    parent = None if n == 0 or from_scratch else round_checkpoint(path, n - 1)
+    if parent is not None and not (parent / "model.safetensors").exists():
+        raise UsageError(f"no checkpoint of round {n - 1} at {parent} to continue from; run `hgdagger aggregate "
+                         f"--round {n - 1}` first, or pass --from-scratch.")
+    out = round_checkpoint(path, n)
+    if (out / "model.safetensors").exists() and not overwrite:
+        raise UsageError(f"{out} already holds a checkpoint of round {n}; pass --overwrite to train it again.")
+    sealed = []
+    for k in range(n + 1):
+        if ds.info(k).status == "open":
+            ds.seal(k)
+            sealed.append(k)
+    weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
+    result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
+                             lr=lr, parent=parent, weights=weights, progress=progress)
+    return {**result, "round": n, "sealed": sealed, "parent": str(parent) if parent else None,
+            "hashes": {str(k): ds.info(k).hash for k in range(n + 1)}}

@@ -51,8 +51,7 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage."""
     ds = Dataset.open(dataset)
     for n in rounds:
-        if ds.info(n).frames == 0:
-            raise UsageError(f"round {n} of {dataset} holds no frames to train on.")
+        ds.info(n)  # an unknown round is refused here; empty ones add nothing (the sampler needs some frames)
     try:
         if parent is not None:
             if not (parent / "model.safetensors").exists():

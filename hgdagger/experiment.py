@@ -1,0 +1,116 @@
+"""`hgdagger experiment`: the whole HG-DAgger loop headless, with the simulated operator, and a BC baseline.
+
+demos (round 0) -> aggregate 0 (behaviour cloning) -> eval -> for each round r = 1..R: collect with the
+round r-1 policy -> aggregate r -> eval -> report. The baseline gets the same expert-labelled frames as
+extra demonstrations instead (its own dataset `<name>-bc`: the same demonstration seeds, then more expert
+episodes until it holds as many frames as round 0 plus every intervention round) and as many training
+steps as the whole DAgger chain, from scratch. Steps already done (a round that exists, a checkpoint that
+exists) are kept, so an interrupted experiment continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+from hgdagger.collect import collect
+from hgdagger.demos import record_demos
+from hgdagger.errors import UsageError
+from hgdagger.evaluate import evaluate_checkpoint
+from hgdagger.report import round_report, write_report
+from hgdagger.rounds import aggregate, round_checkpoint
+from hgdagger.scene import SceneConfig
+from hgdagger.store import Dataset
+from hgdagger.store.schema import write_json
+from hgdagger.training import train_on_rounds
+
+
+@dataclass(frozen=True, kw_only=True)
+class ExperimentConfig:
+    dataset: Path
+    rounds: int = 4
+    demo_episodes: int = 60
+    episodes_per_round: int = 20
+    bc_steps: int = 6000  # round 0's behaviour cloning
+    round_steps: int = 1500  # each later round continues from the previous checkpoint this many steps
+    batch_size: int = 8
+    eval_episodes: int = 20
+    eval_seed: int = 5000  # held out: demonstrations use seeds from `seed`, collection from 1000 + 1000 r
+    seed: int = 0
+    intervention_weight: float = 1.0
+    baseline: bool = True
+    image_size: tuple[int, int] = (240, 320)
+
+    def __post_init__(self) -> None:
+        bad = [f.name for f in fields(self) if isinstance(getattr(self, f.name), int) and f.name != "seed"
+               and not isinstance(getattr(self, f.name), bool) and getattr(self, f.name) < 1]
+        if bad:
+            raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
+
+
+def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> dict:
+    bc = cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
+    ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
+    if ds is None or 0 not in ds.rounds():
+        say(f"baseline: the same {cfg.demo_episodes} demonstrations into {bc}")
+        record_demos(bc, scene, cfg.demo_episodes, cfg.seed)
+    seed = cfg.seed + Dataset.open(bc).info(0).episodes
+    while Dataset.open(bc).info(0).frames < frames:
+        record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)
+        seed += 1
+    out = round_checkpoint(bc, 0)
+    if not (out / "model.safetensors").exists():
+        say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} steps")
+        if Dataset.open(bc).info(0).status == "open":
+            Dataset.open(bc).seal(0)
+        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size)
+    ev = evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
+    return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
+            "autonomous_success": ev["success_rate"], "completion_time_s": ev["mean_completion_time"]}
+
+
+def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
+    h, w = cfg.image_size
+    scene = SceneConfig(image_height=h, image_width=w)
+    path, wall = cfg.dataset, {}
+    start = time.perf_counter()
+    ds = Dataset.open(path) if (path / "dataset.json").exists() else None
+    if ds is None or 0 not in ds.rounds():
+        say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
+        record_demos(path, scene, cfg.demo_episodes, cfg.seed)
+    for r in range(cfg.rounds + 1):
+        t0 = time.perf_counter()
+        ds = Dataset.open(path)
+        if r > 0 and (r not in ds.rounds() or ds.info(r).status == "open"):
+            say(f"round {r}: collecting {cfg.episodes_per_round} episodes with the round {r - 1} policy")
+            done = ds.info(r).episodes if r in ds.rounds() else 0
+            if done < cfg.episodes_per_round:
+                collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
+                        seed=1000 * (r + 1) + done)
+        out = round_checkpoint(path, r)
+        if not (out / "model.safetensors").exists():
+            if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn
+                Dataset.open(path).seal(r)
+                shutil.copytree(round_checkpoint(path, r - 1), out)
+            else:
+                steps = cfg.bc_steps if r == 0 else cfg.round_steps
+                say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
+                aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
+                          intervention_weight=cfg.intervention_weight)
+        say(f"round {r}: evaluating on {cfg.eval_episodes} held-out seeds")
+        evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
+        wall[r] = time.perf_counter() - t0
+    rows = round_report(path)
+    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "wall_seconds_per_round": wall}
+    if cfg.baseline:
+        frames = sum(row["frames"] for row in rows)
+        result["bc_baseline"] = _bc_baseline(cfg, scene, frames, cfg.bc_steps + cfg.rounds * cfg.round_steps, say)
+    out = Path("reports") / path.name
+    files = write_report(path, rows, out)
+    result["files"] = {k: str(v) for k, v in files.items()}
+    result["wall_seconds"] = time.perf_counter() - start
+    write_json(out / "experiment.json", result)
+    return result

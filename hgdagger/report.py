@@ -1,0 +1,131 @@
+"""`hgdagger report`: per round, how much the operator had to step in and how well the policy did alone.
+
+Round n's intervention metrics come from its episode table (episodes collected with the round n-1
+checkpoint); its autonomous figures from `hgdagger eval` of the round-n checkpoint (trained on rounds
+0..n). Round 0 holds the demonstrations (every step is the expert's).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import numpy as np
+
+from hgdagger.rounds import load_evaluation, round_checkpoint
+from hgdagger.store import Dataset
+from hgdagger.store.schema import read_json
+
+
+def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dict:
+    """The intervention metrics of one round's episode table (DESIGN.md, 'Intervention metrics')."""
+    steps, human = np.asarray(table["steps"]), np.asarray(table["human_steps"])
+    takeovers, first = np.asarray(table["takeovers"]), np.asarray(table["first_takeover_step"])
+    n, taken = len(steps), first >= 0
+    return {
+        "episodes": n,
+        "steps": int(steps.sum()),
+        "human_steps": int(human.sum()),
+        "intervention_rate": float(human.sum() / steps.sum()) if steps.sum() else None,
+        "takeovers_per_episode": float(takeovers.mean()) if n else None,
+        "episodes_with_takeover": float((takeovers > 0).mean()) if n else None,
+        "mean_time_to_first_takeover_s": float(first[taken].mean() / fps) if taken.any() else None,
+        "success_rate": float(np.mean(table["success"])) if n else None,
+    }
+
+
+def round_report(path: Path) -> list[dict]:
+    """One row per round: its intervention metrics, and the autonomous evaluation of its checkpoint."""
+    ds = Dataset.open(path)
+    rows = []
+    for n in ds.rounds():
+        info = ds.info(n)
+        row = {"round": n, "status": info.status, "frames": info.frames, "collected_with": info.policy,
+               **intervention_summary(ds.episode_table(n), ds.schema.fps)}
+        ckpt = round_checkpoint(path, n)
+        row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, eval_episodes=None,
+                   train_steps=None, train_seconds=None)
+        if (ckpt / "model.safetensors").exists():
+            row["checkpoint"] = str(ckpt)
+            if (ckpt / "lineage.json").exists():
+                lineage = read_json(ckpt / "lineage.json", "checkpoint lineage")
+                row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
+            ev = load_evaluation(ckpt)
+            if ev is not None:
+                row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
+                           eval_episodes=ev["episodes"])
+        rows.append(row)
+    return rows
+
+
+def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = {}
+    dagger = [r for r in rows if r["round"] >= 1 and r["intervention_rate"] is not None]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot([r["round"] for r in dagger], [100 * r["intervention_rate"] for r in dagger], "o-", color="#c62828")
+    ax[0].set(xlabel="round", ylabel="intervention rate (%)", title="human steps / all steps")
+    ax[1].plot([r["round"] for r in dagger], [r["takeovers_per_episode"] for r in dagger], "o-", color="#6a1b9a",
+               label="takeovers / episode")
+    ax[1].plot([r["round"] for r in dagger], [r["episodes_with_takeover"] for r in dagger], "s--", color="#ef6c00",
+               label="share of episodes with one")
+    ax[1].set(xlabel="round", title="takeovers")
+    ax[1].legend(fontsize=8)
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.set_xticks([r["round"] for r in dagger])
+    fig.tight_layout()
+    files["intervention"] = out / "intervention.png"
+    fig.savefig(files["intervention"], dpi=120)
+    plt.close(fig)
+    evaluated = [r for r in rows if r["autonomous_success"] is not None]
+    fig, ax = plt.subplots(figsize=(4.6, 3.4))
+    ax.plot([r["round"] for r in evaluated], [100 * r["autonomous_success"] for r in evaluated], "o-", color="#2e7d32")
+    ax.set(xlabel="checkpoint of round", ylabel="autonomous success (%)", ylim=(-5, 105), title="policy alone")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    files["success"] = out / "success.png"
+    fig.savefig(files["success"], dpi=120)
+    plt.close(fig)
+    return files
+
+
+COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", "frames", "{}"),
+           ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
+           ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"),
+           ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
+           ("autonomous_success", "autonomous success", "{:.0%}"), ("completion_time_s", "completion (s)", "{:.1f}"),
+           ("train_seconds", "train (s)", "{:.0f}")]
+
+
+def cell(row: dict, key: str, fmt: str) -> str:
+    value = row[key]
+    return "–" if value is None else fmt.format(value)
+
+
+def write_report(path: Path, rows: list[dict], out: Path) -> dict[str, Path]:
+    """PNG plots and one self-contained HTML page (the plots inlined) in `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = _plot(rows, out)
+    images = "".join(
+        f'<img alt="{name}" src="data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}">'
+        for name, p in files.items())
+    head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in COLUMNS)
+    body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>" for r in rows)
+    page = io.StringIO()
+    page.write(f"<!doctype html><html><head><meta charset='utf-8'><title>hgdagger report: {html.escape(str(path))}"
+               "</title><style>body{font:14px sans-serif;margin:24px}table{border-collapse:collapse}"
+               "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}img{max-width:48%;margin:8px}</style>"
+               f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{images}"
+               "<p>Round n's intervention figures are its episodes, collected with the round n-1 checkpoint; "
+               "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n)."
+               "</p></body></html>")
+    files["html"] = out / "report.html"
+    files["html"].write_text(page.getvalue())
+    return files

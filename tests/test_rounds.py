@@ -1,0 +1,81 @@
+"""DAgger rounds through the command line: a small headless experiment, its report and lineage, and
+aggregate's refusals (exit 2, nothing written)."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hgdagger.store import Dataset
+
+
+def hgdagger(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hgdagger.cli", *args], capture_output=True, text=True,
+                          timeout=900, cwd=cwd)
+
+
+def refused(r: subprocess.CompletedProcess, needle: str) -> None:
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory) -> tuple[Path, dict]:
+    cwd = tmp_path_factory.mktemp("experiment")
+    r = hgdagger("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1",
+                 "--bc-steps", "4", "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64",
+                 "--dataset", "./exp", "--json", cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    return cwd, json.loads(r.stdout)
+
+
+def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experiment):
+    cwd, result = experiment
+    rows = result["rounds"]
+    assert [row["round"] for row in rows] == [0, 1, 2]
+    for row in rows:
+        for key in ("intervention_rate", "takeovers_per_episode", "episodes_with_takeover",
+                    "autonomous_success", "completion_time_s", "train_steps"):
+            assert row[key] is not None, (row["round"], key)
+    assert rows[0]["intervention_rate"] == 1.0  # demonstrations: every step is the expert's
+    for row in rows[1:]:
+        assert 0 < row["intervention_rate"] < 1 and row["mean_time_to_first_takeover_s"] is not None
+        assert row["completion_time_s"] == 20.0 or row["autonomous_success"] > 0  # failures count as the limit
+    manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
+    hashes = {str(n): manifest["rounds"][str(n)]["hash"] for n in range(3)}
+    lineage = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "lineage.json").read_text())
+    assert lineage["rounds"] == hashes and all(hashes.values())
+    assert lineage["parent"].endswith("round_001") and lineage["steps"] == 2 and len(lineage["loss_curve"]) == 2
+    page = (cwd / result["files"]["html"]).read_text()
+    assert page.count("data:image/png;base64,") == 2 and "intervention rate" in page
+    assert (cwd / result["files"]["intervention"]).stat().st_size > 1000
+    bc = result["bc_baseline"]
+    assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 4 + 2 * 2
+    report = hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd)
+    assert report.returncode == 0 and json.loads(report.stdout)["rounds"] == rows
+
+
+def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
+    cwd, _ = experiment
+    refused(hgdagger("aggregate", "--round", "3", "--dataset", "./exp", cwd=cwd), "round 3 of exp does not exist")
+    refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=cwd), "already holds a checkpoint")
+    # An empty round: opened by a recorder with no takeover.
+    work = tmp_path / "work"
+    shutil.copytree(cwd / "exp", work / "exp")
+    ds = Dataset.open(work / "exp")
+    ds.writer(3, "test").close()
+    refused(hgdagger("aggregate", "--round", "3", "--dataset", "./exp", cwd=work), "holds no frames")
+    # A missing parent checkpoint (this working folder has no checkpoints/).
+    refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "no checkpoint of round 1")
+    # A sealed round whose content changed.
+    chunk = next(p for p in sorted((work / "exp" / "rounds" / "round_001").rglob("*")) if p.is_file()
+                 and "action" in str(p) and p.name != "zarr.json")
+    chunk.write_bytes(chunk.read_bytes()[::-1])
+    before = sorted(p.name for p in work.rglob("*"))
+    refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--from-scratch", cwd=work),
+            "changed after it was sealed")
+    assert sorted(p.name for p in work.rglob("*")) == before
