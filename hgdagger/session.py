@@ -80,12 +80,15 @@ class Session:
         self.instruction = scene.instruction  # applied from the next episode on (see set_instruction)
         self._episode = -1
         self._takeovers = self._steps = self._human_steps = 0
-        self._round = {"episodes": 0, "takeovers": 0, "steps": 0, "human_steps": 0}
-        if recorder is not None and round_number is not None:
-            table = recorder.dataset.episode_table(round_number)
-            self._round = {"episodes": len(table["steps"]), "takeovers": int(np.sum(table["takeovers"])),
-                           "steps": int(np.sum(table["steps"])), "human_steps": int(np.sum(table["human_steps"]))}
+        self._round = self._round_totals()
         self.start_episode()
+
+    def _round_totals(self) -> dict[str, int]:
+        if self.recorder is None or self.round is None:
+            return {"episodes": 0, "takeovers": 0, "steps": 0, "human_steps": 0}
+        table = self.recorder.dataset.episode_table(self.round)
+        return {"episodes": len(table["steps"]), "takeovers": int(np.sum(table["takeovers"])),
+                "steps": int(np.sum(table["steps"])), "human_steps": int(np.sum(table["human_steps"]))}
 
     # -- state changes -------------------------------------------------------------------------------------
     def start_episode(self, seed: int | None = None) -> None:
@@ -128,11 +131,22 @@ class Session:
         self.start_episode()
 
     def close_round(self) -> int | None:
-        """End the running episode (logged, not folded), commit and stop recording; returns the round."""
+        """End the running episode (logged, not folded), commit and stop recording; returns the round closed."""
+        closed = self.round
         if self.recorder is not None:
             self._stop_recording("round closed")
+            self.round = None
             self.start_episode()
-        return self.round
+        return closed
+
+    def switch(self, policy: Policy, recorder: Recorder | None, round_number: int | None) -> None:
+        """Go on with `policy`, recording into `round_number` (e.g. after the round was closed and trained on),
+        from a fresh episode."""
+        if self.recorder is not None:
+            self._stop_recording("policy switched")
+        self.policy, self.recorder, self.round = policy, recorder, round_number
+        self._round = self._round_totals()
+        self.start_episode()
 
     # -- the loop ------------------------------------------------------------------------------------------
     def tick(self, render: bool = False) -> StepInfo:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import queue
 import socket
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ from hgdagger.demos import schema_for
 from hgdagger.errors import UsageError
 from hgdagger.operators import TeleopOperator
 from hgdagger.policy_controller import load_policy
+from hgdagger.rounds import round_checkpoint
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
@@ -43,6 +45,7 @@ class ServeConfig:
     camera_fps: float = 25.0
     scene_fps: float = 10.0  # the 3D mirror; without a GPU each of its frames costs the browser most
     executor: str = "rtc"
+    train_steps: int = 1000  # of "Close round & train"
 
     def __post_init__(self) -> None:
         for name in ("camera_fps", "scene_fps"):
@@ -85,6 +88,8 @@ class OperatorApp:
         self.server.on_client_disconnect(self._disconnect)
         self.ticks = 0
         self.frames_sent = 0
+        self.training: str | None = None  # what "Close round & train" is doing, while it runs
+        self.last_training = ""
 
     @property
     def url(self) -> str:
@@ -92,7 +97,8 @@ class OperatorApp:
         return f"http://{host}:{self.server.get_port()}"
 
     def _connect(self, client: viser.ClientHandle) -> None:
-        controls = ClientControls(client, self.commands, self.where, self.session.instruction)
+        controls = ClientControls(client, self.commands, self.where, self.session.instruction,
+                                  close_round=lambda s: self.close_round_and_train())
         self.controls[client.client_id] = controls
         operator = self.roles.connect(client.client_id)
         self.commands.put(lambda s: controls.set_operator(operator, self.operator.poses(self.scene)))
@@ -118,11 +124,49 @@ class OperatorApp:
             self.view.update(self.scene, images, mirror)
             self.frames_sent += images is not None
 
+    def close_round_and_train(self) -> None:
+        """Close the round, aggregate it in the background (progress in the panel), then switch the session to
+        the new policy, recording into the next round. Runs on the loop thread (queued by the button)."""
+        if self.training is not None or self.session.recorder is None:
+            return
+        n = self.session.close_round()
+        self.training = f"closing round {n}"
+        threading.Thread(target=self._train, args=(n,), name="hgdagger-aggregate", daemon=True).start()
+
+    def _train(self, n: int) -> None:
+        from hgdagger.rounds import aggregate, collection_round
+
+        cfg = self.config
+        steps = cfg.train_steps
+
+        def progress(k: int, loss: float) -> None:
+            self.training = f"training on rounds 0..{n}: step {k}/{steps}, loss {loss:.4f}"
+
+        try:
+            result = aggregate(cfg.dataset, n, steps=steps, progress=progress,
+                               from_scratch=not (round_checkpoint(cfg.dataset, n - 1) / "model.safetensors").exists())
+            spec, note = result["checkpoint"], f"round {n} trained: now running {result['checkpoint']}"
+        except Exception as e:  # noqa: BLE001 - shown to the operator; the session goes on
+            spec, note = cfg.policy, f"could not train on round {n}: {e}"
+        dataset = Dataset.open(cfg.dataset)
+        policy = load_policy(spec, cfg.scene, mode=cfg.executor)
+        round_number = collection_round(dataset)
+
+        def switch(session: Session) -> None:
+            session.switch(policy, Recorder(dataset, round_number, policy=policy.name), round_number)
+            self.where = f"`{cfg.dataset}` round {round_number}"
+            for controls in self.controls.values():
+                controls.where = self.where
+            self.training, self.last_training = None, note
+
+        self.commands.put(switch)
+
     def refresh_panels(self) -> None:
         status = self.session.status()
         poses = self.operator.poses(self.scene)
+        training = self.training or self.last_training
         for controls in list(self.controls.values()):
-            controls.update(status, self.roles.holder, poses)
+            controls.update(status, self.roles.holder, poses, training)
 
     def run(self, seconds: float | None = None) -> None:
         """The control loop, paced to real time, until interrupted (or for `seconds` of wall time)."""

@@ -49,6 +49,8 @@ def banner(status: SessionStatus, operator: bool, holder: int | None) -> str:
 
 
 def live_panel(status: SessionStatus, where: str) -> str:
+    if status.round is None:
+        where = "not recording (training)"
     rate = f"{status.intervention_rate:.1%}" if status.round_steps else "–"
     return "\n".join([
         f"**Round** {status.round if status.round is not None else '–'} → {where}  ",
@@ -62,7 +64,8 @@ def live_panel(status: SessionStatus, where: str) -> str:
 
 
 class ClientControls:
-    def __init__(self, client: viser.ClientHandle, commands: queue.SimpleQueue, where: str, instruction: str) -> None:
+    def __init__(self, client: viser.ClientHandle, commands: queue.SimpleQueue, where: str, instruction: str,
+                 close_round: Command) -> None:
         self.client, self.commands, self.where = client, commands, where
         self.operator = False
         self.gizmos: dict[str, viser.TransformControlsHandle] = {}
@@ -78,6 +81,7 @@ class ClientControls:
                 "Mark failure": gui.add_button("Mark failure (F)"),
                 "Toggle left gripper": gui.add_button("Left gripper open/close (Q)"),
                 "Toggle right gripper": gui.add_button("Right gripper open/close (E)"),
+                "Close round & train": gui.add_button("Close round & train"),
             }
         actions: dict[str, Command] = {
             "Take over": lambda s: s.take_over(),
@@ -86,12 +90,14 @@ class ClientControls:
             "Mark failure": lambda s: s.mark_failure(),
             "Toggle left gripper": lambda s: self._toggle(s, "left"),
             "Toggle right gripper": lambda s: self._toggle(s, "right"),
+            "Close round & train": close_round,
         }
         self.hotkeys = {}
         for name, button in self.buttons.items():
             button.on_click(self._queue_from(actions[name]))
-            self.hotkeys[name] = gui.add_command(name, hotkey=HOTKEYS[name])
-            self.hotkeys[name].on_trigger(self._queue_from(actions[name]))
+            if name in HOTKEYS:
+                self.hotkeys[name] = gui.add_command(name, hotkey=HOTKEYS[name])
+                self.hotkeys[name].on_trigger(self._queue_from(actions[name]))
         with gui.add_folder("Task", order=3):
             self.task = gui.add_dropdown("Task", tuple(TASKS), initial_value=next(iter(TASKS)))
             self.instruction = gui.add_text("Instruction", initial_value=instruction,
@@ -143,9 +149,9 @@ class ClientControls:
         return handler
 
     def update(self, status: SessionStatus, holder: int | None,
-               poses: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+               poses: dict[str, tuple[np.ndarray, np.ndarray]], training: str = "") -> None:
         self.banner.content = banner(status, self.operator, holder)
-        self.panel.content = live_panel(status, self.where)
+        self.panel.content = live_panel(status, self.where) + (f"  \n**Round & train:** {training}" if training else "")
         if not status.gate:  # the gizmos follow the arms until the operator grabs one
             for arm, gizmo in self.gizmos.items():
                 if arm not in self.dragging:

@@ -1,6 +1,6 @@
 """The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds,
 Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches,
-and the dataset holds exactly the gated frames. HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
+the dataset holds exactly the gated frames, and Close round & train switches to the policy trained on them. HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
 
 import os
 import shutil
@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from hgdagger.demos import record_demos
 from hgdagger.scene import SceneConfig
 from hgdagger.scene.observation import HOME
 from hgdagger.store import Dataset
@@ -47,17 +48,19 @@ def project(camera, point) -> np.ndarray:
 
 
 @pytest.fixture
-def app(tmp_path):
+def app(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # checkpoints/<dataset>/ is relative to the working folder
     torch.manual_seed(0)
     policy = VLAPolicy(get_preset("tiny"))  # a real tiny policy (random weights) that stays near home
     mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)  # grippers mostly open, inside their range
     policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
     save_checkpoint(policy, tmp_path / "ckpt")
+    record_demos(tmp_path / "towel", SceneConfig(), 1, seed=0)  # round 0, for "Close round & train"
     holder, stop = {}, threading.Event()
 
     def run():  # the app is built and run on one thread (its renderer's GL context lives there)
         a = OperatorApp(ServeConfig(dataset=tmp_path / "towel", round=1, policy=str(tmp_path / "ckpt"),
-                                    scene=SceneConfig(), port=0, seed=50))
+                                    scene=SceneConfig(), port=0, seed=50, train_steps=2))
         holder["app"] = a
         try:
             while not stop.is_set():
@@ -143,10 +146,17 @@ def test_operator_ui_end_to_end(app, tmp_path):
         wait_for(lambda: not app.session.gate, 10, "the release")
         page.wait_for_selector("#hgdagger-control[data-gate='0']", timeout=10_000)
         human = app.session.status().round_human_steps
+
+        # Close round & train: round 1 is sealed and trained on; the session goes on with the new policy.
+        page.get_by_role("button", name="Close round & train").click()
+        wait_for(lambda: app.session.round == 2, 180, "the new policy")
+        assert app.session.policy.name.endswith("round_001")
+        page.wait_for_selector("text=round 1 trained", timeout=10_000)
         browser.close()
 
     app.shutdown()  # closing the app commits the round
     dataset = Dataset.open(app.config.dataset)
+    assert dataset.info(1).status == "sealed"
     table = dataset.episode_table(1)
     reader = dataset.reader(1)
     assert reader.frames == int(table["human_steps"].sum()) == human > 0
