@@ -1,5 +1,6 @@
 """`hgdagger serve` as a user starts it: a real viser server on loopback, and a busy port refused."""
 
+import signal
 import socket
 import subprocess
 import sys
@@ -13,10 +14,10 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_serve_answers_on_loopback_and_a_busy_port_is_refused():
-    port = free_port()
+def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
+    port = free_port()  # run in a scratch folder: serve records into datasets/towel there
     server = subprocess.Popen([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
@@ -29,9 +30,11 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused():
         with socket.socket() as s:  # bound to loopback only
             assert s.connect_ex(("127.0.0.1", port)) == 0
         second = subprocess.run([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
-                                capture_output=True, text=True, timeout=60)
+                                capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert second.returncode == 2
         assert f"cannot listen on 127.0.0.1:{port}" in second.stderr.strip().splitlines()[-1]
     finally:
-        server.terminate()
-        server.wait(timeout=30)
+        server.send_signal(signal.SIGINT)  # as Ctrl+C: the round is committed on the way out
+        out, _ = server.communicate(timeout=60)
+    assert "committed" in out, out
+    assert (tmp_path / "datasets" / "towel" / "rounds" / "round_001").is_dir()

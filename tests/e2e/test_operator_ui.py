@@ -1,6 +1,7 @@
 """The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds,
 Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches,
-the dataset holds exactly the gated frames, and Close round & train switches to the policy trained on them. HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
+the dataset holds exactly the gated frames, and Close round & train switches to the policy trained on them.
+HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
 
 import os
 import shutil
