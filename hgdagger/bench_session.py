@@ -36,22 +36,15 @@ def bench_session(seconds: float = 20.0) -> dict:
     chromium = shutil.which("chromium")
     if chromium is None:
         raise UsageError("bench session needs Debian's chromium (apt-get install chromium); see the README.")
-    import torch
     from playwright.sync_api import sync_playwright
 
     from hgdagger.bench import machine, peak_memory_mb
     from hgdagger.scene import SceneConfig
-    from hgdagger.scene.observation import HOME
-    from policy import VLAPolicy, get_preset
-    from policy.checkpoint import save_checkpoint
+    from hgdagger.training import untrained_checkpoint
     from ui.app import OperatorApp, ServeConfig
 
     tmp = Path(tempfile.mkdtemp(prefix="hgdagger-bench-"))
-    torch.manual_seed(0)
-    policy = VLAPolicy(get_preset("tiny"))
-    mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)
-    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
-    save_checkpoint(policy, tmp / "policy")
+    untrained_checkpoint(tmp / "policy")
     holder: dict = {}
     ready, measure, done = threading.Event(), threading.Event(), threading.Event()
 

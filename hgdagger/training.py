@@ -78,3 +78,18 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
                    out=out, resume=resume, lineage=lineage, progress=progress)
     return {"checkpoint": str(out), "steps": len(losses), "first_loss": losses[0], "last_loss": losses[-1],
             "frames": len(sampler), "rounds": rounds}
+
+
+def untrained_checkpoint(out: Path, preset: str = "tiny") -> Path:
+    """A fresh policy with random weights saved as a checkpoint, its actions normalised around the home pose
+    (grippers mostly open): the compute of a trained policy without training one (benchmarks, loop tests)."""
+    from hgdagger.scene.observation import GRIPPER_INDEX, HOME
+    from policy.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    policy = VLAPolicy(get_preset(preset))
+    mean = HOME.copy()
+    mean[list(GRIPPER_INDEX.values())] = 0.9
+    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
+    save_checkpoint(policy, out)
+    return out

@@ -8,18 +8,16 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from hgdagger.demos import schema_for
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.operators import GatingConfig, ScriptedOperator, TeleopOperator
 from hgdagger.policy_controller import PolicyController
 from hgdagger.scene import FoldingScene, SceneConfig
-from hgdagger.scene.observation import HOME, JOINT_INDEX
+from hgdagger.scene.observation import JOINT_INDEX
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
-from policy import VLAPolicy, get_preset
-from policy.checkpoint import save_checkpoint
+from hgdagger.training import untrained_checkpoint
 
 CONFIG = SceneConfig(image_height=48, image_width=64)
 
@@ -34,13 +32,7 @@ def scene():
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     """A real tiny policy (random weights) whose actions stay near the home pose."""
-    torch.manual_seed(0)
-    policy = VLAPolicy(get_preset("tiny"))
-    mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)  # grippers mostly open, inside their range
-    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
-    path = tmp_path_factory.mktemp("ckpt") / "tiny"
-    save_checkpoint(policy, path)
-    return path
+    return untrained_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
 
 
 def test_only_gated_steps_are_recorded_exactly(scene, tmp_path):

@@ -11,14 +11,11 @@ import time
 import mujoco
 import numpy as np
 import pytest
-import torch
 
 from hgdagger.demos import record_demos
 from hgdagger.scene import SceneConfig
-from hgdagger.scene.observation import HOME
 from hgdagger.store import Dataset
-from policy import VLAPolicy, get_preset
-from policy.checkpoint import save_checkpoint
+from hgdagger.training import untrained_checkpoint
 from ui.app import OperatorApp, ServeConfig
 
 CHROMIUM = shutil.which("chromium")
@@ -51,11 +48,7 @@ def project(camera, point) -> np.ndarray:
 @pytest.fixture
 def app(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # checkpoints/<dataset>/ is relative to the working folder
-    torch.manual_seed(0)
-    policy = VLAPolicy(get_preset("tiny"))  # a real tiny policy (random weights) that stays near home
-    mean = np.where(np.isin(np.arange(14), [6, 13]), 0.9, HOME)  # grippers mostly open, inside their range
-    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
-    save_checkpoint(policy, tmp_path / "ckpt")
+    untrained_checkpoint(tmp_path / "ckpt")  # a real tiny policy (random weights) that stays near home
     record_demos(tmp_path / "towel", SceneConfig(), 1, seed=0)  # round 0, for "Close round & train"
     holder, stop = {}, threading.Event()
 
