@@ -346,7 +346,8 @@ def aggregate(
             if not skip and a != "--nproc" and not a.startswith("--nproc="):
                 args.append(a)
             skip = a == "--nproc"
-        os.execvp("torchrun", ["torchrun", f"--nproc-per-node={nproc}", "-m", "hgdagger.cli", *args])
+        os.execv(sys.executable, [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}",
+                                  "-m", "hgdagger.cli", *args])  # torchrun, from this environment
     out = round_checkpoint(path, round_number)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
