@@ -349,12 +349,16 @@ def aggregate(
         os.execv(sys.executable, [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}",
                                   "-m", "hgdagger.cli", *args])  # torchrun, from this environment
     out = round_checkpoint(path, round_number)
+    first_rank = os.environ.get("RANK", "0") == "0"  # under torchrun, one process reports
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
+                  TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(),
+                  disable=as_json or not first_rank) as bar:
         job = bar.add_task(f"aggregate rounds 0..{round_number} -> {out}", total=steps, loss=float("nan"))
         result = run(path, round_number, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
                      from_scratch=from_scratch, intervention_weight=intervention_weight, overwrite=overwrite,
                      progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
+    if not first_rank:
+        return
     _emit(result, as_json, lambda r: print(
         f"round {r['round']}: sealed {r['sealed'] or 'nothing new'}; trained {r['steps']} steps on {r['frames']} "
         f"frames of rounds 0..{r['round']} (loss {r['first_loss']:.4f} -> {r['last_loss']:.4f}) from "
