@@ -63,12 +63,8 @@ class SceneView:
         obs = scene.observe()
         self.cameras = tuple(obs.images)
         with server.gui.add_folder("Cameras", order=10):
-            # One image of the views stacked (in this order, top first): a third of the messages and decodes.
-            self.feed = server.gui.add_image(self._stack(obs.images), label=" · ".join(self.cameras),
-                                             format="jpeg", jpeg_quality=80)
-
-    def _stack(self, images: dict[str, np.ndarray]) -> np.ndarray:
-        return np.concatenate([images[c] for c in self.cameras], axis=0)
+            self.images = {name: server.gui.add_image(image, label=name, format="jpeg", jpeg_quality=80)
+                           for name, image in obs.images.items()}
 
     def update(self, scene: FoldingScene, images: dict[str, np.ndarray] | None, mirror: bool = True) -> None:
         d = scene.data
@@ -78,5 +74,6 @@ class SceneView:
                     handle.position, handle.wxyz = d.xpos[body], d.xquat[body]
                 self.cloth.vertices = d.flexvert_xpos.astype(np.float32)
             if images is not None:
-                self.feed.image = self._stack(images)
+                for name, image in images.items():
+                    self.images[name].image = image
         self.server.flush()

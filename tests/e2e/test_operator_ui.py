@@ -89,17 +89,17 @@ def test_operator_ui_end_to_end(app, tmp_path):
         client = next(iter(app.server.get_clients().values()))
         wait_for(lambda: app.controls[client.client_id].gizmos, what="the operator's gizmos")
 
-        # The three camera views (one stacked feed: top, left_wrist, right_wrist), updating.
-        label = " · ".join(app.view.cameras)
-        assert label == "top · left_wrist · right_wrist" and page.get_by_text(label).is_visible()
-        feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => [e.src, e.naturalHeight, e.naturalWidth])"
-        seen = set()
+        # Three camera images, each updating.
+        for name in ("top", "left_wrist", "right_wrist"):
+            assert page.get_by_text(name, exact=True).is_visible()
+        feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => e.src)"
+        seen = [set() for _ in range(3)]
         end = time.time() + 3
         while time.time() < end:
-            (src, height, width), = page.eval_on_selector_all("img", feeds)
-            seen.add(src)
+            for s, src in zip(seen, page.eval_on_selector_all("img", feeds), strict=True):
+                s.add(src)
             time.sleep(0.02)
-        assert (height, width) == (3 * 240, 320) and len(seen) >= 10, (height, width, len(seen))
+        assert all(len(s) >= 10 for s in seen), [len(s) for s in seen]
 
         # A second client only watches.
         watcher = browser.new_page(viewport={"width": 1000, "height": 700})
