@@ -36,6 +36,8 @@ class Policy(Protocol):
 class Operator(Protocol):
     name: str
 
+    def start_episode(self) -> None: ...
+
     def take_control(self, scene: FoldingScene) -> None: ...
 
     def action(self, scene: FoldingScene) -> np.ndarray: ...
@@ -99,8 +101,7 @@ class Session:
         self.gate, self.last_info = False, None
         self._takeovers = self._steps = self._human_steps = 0
         self.policy.reset(self.scene)
-        if hasattr(self.operator, "start_episode"):
-            self.operator.start_episode()
+        self.operator.start_episode()
         self._episode = self.recorder.begin_episode(seed, self.instruction) if self.recorder else \
             self._episode + 1
 
@@ -122,12 +123,17 @@ class Session:
 
     def mark_failure(self) -> None:
         """End the episode as failed (the operator judged it lost) and start the next."""
-        self._end(success=False, note="marked failed")
-        self.start_episode()
+        self._abandon("marked failed")
 
     def reset(self) -> None:
         """Abandon the episode (logged, not folded) and start the next seed."""
-        self._end(success=False, note="reset")
+        self._abandon("reset")
+
+    def _abandon(self, note: str) -> None:
+        if self._steps:
+            self._end(success=False, note=note)
+        elif self.recorder is not None:
+            self.recorder.discard_episode()  # not a single step yet: it leaves no row
         self.start_episode()
 
     def close_round(self) -> int | None:

@@ -26,6 +26,9 @@ class TeleopOperator:
         self.ik = BimanualIK(scene_config)
         self.targets: dict[str, PinchTarget] = {}
 
+    def start_episode(self) -> None:
+        self.targets = {}
+
     def take_control(self, scene: FoldingScene) -> None:
         self.ik.set_joints(scene.command)
         self.ik.posture.set_target(self.ik.q)  # hold the current posture, do not drift home
