@@ -4,7 +4,7 @@ The loop is `serve`'s: physics at 50 Hz, the three views, a tiny policy (random 
 trained one) in the RTC executor on its thread, the recorder (the operator takes over for 2 s of every 4, so
 half the steps are written), the 3D mirror and the camera feed sent to one headless Chromium (software
 WebGL, 1280x720). Reported: the real-time factor (simulated / wall seconds, the baseline being real time),
-the control tick's work time, the camera-feed frames per second the browser displayed (counted in the page)
+the control tick's work time, the frames per second each camera image showed in the browser (counted in the page)
 against the rate sent, the server's CPU use and its peak memory.
 """
 
@@ -105,8 +105,8 @@ def bench_session(seconds: float = 20.0) -> dict:
         "tick_work_ms_mean": float(work.mean()),
         "tick_work_ms_p99": float(np.percentile(work, 99)),
         "camera_fps_sent": frames / wall,
-        "camera_fps_in_client": shown / wall,
-        "client_over_sent": shown / max(frames, 1),
+        "camera_fps_in_client": shown / len(app.view.images) / wall,  # per camera image
+        "client_over_sent": shown / len(app.view.images) / max(frames, 1),
         "human_steps_recorded": status.round_human_steps,
         "server_cpu_cores": cpu / wall,
         "peak_memory_mb": peak_memory_mb(),
