@@ -13,7 +13,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from hgdagger.collect import collect
@@ -45,10 +45,13 @@ class ExperimentConfig:
     image_size: tuple[int, int] = (240, 320)
 
     def __post_init__(self) -> None:
-        bad = [f.name for f in fields(self) if isinstance(getattr(self, f.name), int) and f.name != "seed"
-               and not isinstance(getattr(self, f.name), bool) and getattr(self, f.name) < 1]
+        counts = ("rounds", "demo_episodes", "episodes_per_round", "bc_steps", "round_steps", "batch_size",
+                  "eval_episodes")
+        bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
+        if self.intervention_weight <= 0 or min(self.seed, self.eval_seed) < 0:
+            raise UsageError("experiment: the intervention weight must be positive and seeds non-negative.")
 
 
 def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> dict:
