@@ -57,7 +57,7 @@ def eval_(
     """
     from rich.progress import Progress
 
-    from hgdagger.evaluate import evaluate
+    from hgdagger.evaluate import evaluate, evaluate_checkpoint
     from hgdagger.experts import FoldingExpert
     from hgdagger.scene import SceneConfig, get_task
 
@@ -66,24 +66,18 @@ def eval_(
     get_task(task)
     h, w = _image_size(image_size)
     config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple)
-    if policy == "expert":
-        make = lambda: FoldingExpert(scene_config=config)  # noqa: E731
-    else:
-        from hgdagger.policy_controller import PolicyController
-
-        path = Path(policy)
-        if not (path / "model.safetensors").exists():
-            raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
-        make = lambda: PolicyController(path)  # noqa: E731
+    if policy != "expert" and not (Path(policy) / "model.safetensors").exists():
+        raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
     with Progress(transient=True, disable=as_json) as bar:
         job = bar.add_task(f"{policy} on {task}", total=episodes)
-        summary = evaluate(config, make, episodes, seed, perturb, progress=lambda r: bar.advance(job))
-    result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
-              **summary.to_dict()}
-    if policy != "expert":
-        from hgdagger.rounds import save_evaluation
-
-        save_evaluation(Path(policy), result)
+        advance = lambda r: bar.advance(job)  # noqa: E731
+        if policy == "expert":
+            summary = evaluate(config, lambda: FoldingExpert(scene_config=config), episodes, seed, perturb,
+                               progress=advance)
+            result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
+                      **summary.to_dict()}
+        else:  # a checkpoint's figures are also kept in its folder
+            result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance)
 
     def render(r: dict) -> None:
         print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "
@@ -166,9 +160,10 @@ def _session_round(round_number: int | None, path: Path, config) -> int:
     from hgdagger.rounds import collection_round
     from hgdagger.store import Dataset
 
-    rounds = Dataset.open(path, schema_for(config)).rounds() if (path / "dataset.json").exists() else []
+    ds = Dataset.open(path, schema_for(config)) if (path / "dataset.json").exists() else None
+    rounds = ds.rounds() if ds is not None else []
     if round_number is None:
-        return collection_round(Dataset.open(path, schema_for(config))) if rounds else 1
+        return collection_round(ds) if rounds else 1
     if round_number < 1:
         raise UsageError("round 0 holds the demonstrations (`hgdagger demos`); collect into round 1 or later.")
     if round_number > max([0, *rounds]) + 1:
@@ -333,14 +328,12 @@ def aggregate(
 
     path = dataset_path(dataset)
     if nproc > 1 and "WORLD_SIZE" not in os.environ:
-        from hgdagger.rounds import _check_rounds
+        from hgdagger.rounds import check_rounds, seal_through
         from hgdagger.store import Dataset
 
         ds = Dataset.open(path)
-        _check_rounds(ds, path, round_number)
-        for k in range(round_number + 1):  # sealed here, once, before the ranks start
-            if ds.info(k).status == "open":
-                ds.seal(k)
+        check_rounds(ds, path, round_number)
+        seal_through(ds, round_number)  # here, once, before the ranks start
         args, skip = [], False
         for a in sys.argv[1:]:  # the same command, each rank in one process
             if not skip and a != "--nproc" and not a.startswith("--nproc="):

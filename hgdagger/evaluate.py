@@ -108,14 +108,14 @@ def evaluate(
     )
 
 
-def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int,
+def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int, perturb: float = 0.0,
                         progress: Callable[[EpisodeResult], None] | None = None) -> dict:
     """`evaluate` a checkpoint folder (chunks executed synchronously) and keep the summary in its folder."""
     from hgdagger.policy_controller import PolicyController
     from hgdagger.rounds import save_evaluation
 
-    summary = evaluate(config, lambda: PolicyController(checkpoint), episodes, seed, progress=progress)
+    summary = evaluate(config, lambda: PolicyController(checkpoint), episodes, seed, perturb, progress=progress)
     result = {"policy": str(checkpoint), "task": config.task, "seed": seed, "crumple": config.crumple,
-              "perturb": 0.0, **summary.to_dict()}
+              "perturb": perturb, **summary.to_dict()}
     save_evaluation(checkpoint, result)
     return result

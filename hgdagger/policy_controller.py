@@ -87,10 +87,6 @@ class PolicyController:
         self.last = limit_rate(target, self.last, self.joint_speed / scene.config.control_hz)
         return self.last.copy()
 
-    @property
-    def rejected(self) -> int:
-        return 0 if self.executor is None else self.executor.stats.rejected
-
 
 def load_policy(spec: str, scene_config, mode: str = "sync"):
     """'expert', 'noisy-expert' (the expert with drifting joint errors) or a checkpoint folder."""

@@ -57,7 +57,8 @@ def load_evaluation(checkpoint: Path) -> dict | None:
     return plain[-1] if plain else None
 
 
-def _check_rounds(ds: Dataset, path: Path, n: int) -> None:
+def check_rounds(ds: Dataset, path: Path, n: int) -> None:
+    """Refuse (UsageError) a missing round 0..n, an empty round n, or a sealed round whose content changed."""
     rounds = ds.rounds()
     missing = [k for k in range(n + 1) if k not in rounds]
     if missing:
@@ -84,6 +85,14 @@ def _check_rounds(ds: Dataset, path: Path, n: int) -> None:
                              "more.")
 
 
+def seal_through(ds: Dataset, n: int) -> list[int]:
+    """Seal every open round 0..n (a round trained on must not change); returns those sealed now."""
+    sealed = [k for k in range(n + 1) if ds.info(k).status == "open"]
+    for k in sealed:
+        ds.seal(k)
+    return sealed
+
+
 def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8, lr: float = 3e-4,
               from_scratch: bool = False, intervention_weight: float = 1.0, overwrite: bool = False,
               progress=None) -> dict:
@@ -98,7 +107,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     if intervention_weight <= 0:
         raise UsageError(f"--intervention-weight must be positive, not {intervention_weight}.")
     ds = Dataset.open(path)
-    _check_rounds(ds, path, n)
+    check_rounds(ds, path, n)
     parent = None if n == 0 or from_scratch else round_checkpoint(path, n - 1)
     if parent is not None and not (parent / "model.safetensors").exists():
         raise UsageError(f"no checkpoint of round {n - 1} at {parent} to continue from; run `hgdagger aggregate "
@@ -106,11 +115,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     out = round_checkpoint(path, n)
     if (out / "model.safetensors").exists() and not overwrite:
         raise UsageError(f"{out} already holds a checkpoint of round {n}; pass --overwrite to train it again.")
-    sealed = []
-    for k in range(n + 1):
-        if ds.info(k).status == "open":
-            ds.seal(k)
-            sealed.append(k)
+    sealed = seal_through(ds, n)
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
     result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
                              lr=lr, parent=parent, weights=weights, progress=progress)

@@ -68,16 +68,13 @@ def test_only_gated_steps_are_recorded_exactly(scene, tmp_path):
 def test_take_over_starts_from_the_commanded_pose_without_a_jump(scene, checkpoint):
     for operator in (TeleopOperator(CONFIG), ScriptedOperator(scene_config=CONFIG)):
         session = Session(scene, PolicyController(checkpoint), operator, seed=11)
-        steps = []
         for _ in range(30):
-            last = scene.command.copy()
             session.tick()
-            steps.append(np.max(np.abs(scene.command[JOINT_INDEX] - last[JOINT_INDEX])))
         last = scene.command.copy()
         session.take_over()
         session.tick()
         jump = np.max(np.abs(scene.command[JOINT_INDEX] - last[JOINT_INDEX]))
-        # At most one tick of the joints' rate limit (3 rad/s at 50 Hz), and no more than the policy's own steps.
+        # At most one tick of the joints' rate limit (3 rad/s at 50 Hz).
         assert jump <= 3.0 / 50 + 1e-9, (operator.name, jump)
         if operator.name == "browser":
             assert jump < 0.01, jump  # the gizmo targets sit where the arm was commanded: the IK holds it
