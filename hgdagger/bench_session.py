@@ -66,8 +66,7 @@ def bench_session(seconds: float = 20.0) -> dict:
 
         app.step = timed
         try:
-            while not done.is_set():
-                app.run(seconds=0.25)
+            app.run(stop=done)  # one paced loop: restarting it would forgive the lag at each restart
         finally:
             holder["work"] = work
             app.close()

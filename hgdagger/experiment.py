@@ -3,8 +3,10 @@
 demos (round 0) -> aggregate 0 (behaviour cloning) -> eval -> for each round r = 1..R: collect with the
 round r-1 policy -> aggregate r -> eval -> report. The baseline gets the same expert-labelled frames as
 extra demonstrations instead (its own dataset `<name>-bc`: the same demonstration seeds, then more expert
-episodes until it holds as many frames as round 0 plus every intervention round) and as many training
-steps as the whole DAgger chain, from scratch. Steps already done (a round that exists, a checkpoint that
+episodes until it holds as many frames as round 0 plus every intervention round). Like the DAgger chain it
+starts from round 0's checkpoint and trains as many steps as the chain's later rounds together, so the two
+differ only in where the extra expert labels come from (more demonstrations, or takeovers of the policy's
+own rollouts). Steps already done (a round that exists, a checkpoint that
 exists) are kept, so an interrupted experiment continues where it stopped.
 """
 
@@ -66,10 +68,11 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         seed += 1
     out = round_checkpoint(bc, 0)
     if not (out / "model.safetensors").exists():
-        say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} steps")
+        say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
-        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size)
+        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size,
+                        parent=round_checkpoint(cfg.dataset, 0))
     ev = evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
             "autonomous_success": ev["success_rate"], "completion_time_s": ev["mean_completion_time"]}
@@ -110,7 +113,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "wall_seconds_per_round": wall}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
-        result["bc_baseline"] = _bc_baseline(cfg, scene, frames, cfg.bc_steps + cfg.rounds * cfg.round_steps, say)
+        result["bc_baseline"] = _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, say)
     out = Path("reports") / path.name
     files = write_report(path, rows, out)
     result["files"] = {k: str(v) for k, v in files.items()}

@@ -52,11 +52,13 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     ds = Dataset.open(dataset)
     for n in rounds:
         ds.info(n)  # an unknown round is refused here; empty ones add nothing (the sampler needs some frames)
+    # A resumed run starts from its own averaged weights; the raw ones come back with the optimiser state.
+    start = out if resume and (out / "train_state.json").exists() else parent
     try:
-        if parent is not None:
-            if not (parent / "model.safetensors").exists():
-                raise UsageError(f"no checkpoint at {parent} (model.safetensors is missing).")
-            policy = load_checkpoint(parent).train()
+        if start is not None:
+            if not (start / "model.safetensors").exists():
+                raise UsageError(f"no checkpoint at {start} (model.safetensors is missing).")
+            policy = load_checkpoint(start).train()
             cfg: PolicyConfig = policy.cfg
         else:
             cfg = get_preset(preset)

@@ -6,6 +6,7 @@ import json
 from dataclasses import asdict
 from pathlib import Path
 
+import torch
 from safetensors.torch import load_file, save_file
 
 from policy.config import BackboneConfig, PolicyConfig
@@ -20,9 +21,11 @@ def config_from_json(d: dict) -> PolicyConfig:
     return PolicyConfig(backbone=BackboneConfig(**b), **d)
 
 
-def save_checkpoint(policy: VLAPolicy, path: Path, lineage: dict | None = None) -> None:
+def save_checkpoint(policy: VLAPolicy, path: Path, lineage: dict | None = None,
+                    weights: dict[str, torch.Tensor] | None = None) -> None:
+    """`weights` (e.g. the trainer's average) replace the policy's own floating-point tensors."""
     path.mkdir(parents=True, exist_ok=True)
-    state = {k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()}
+    state = {k: v.detach().contiguous().cpu() for k, v in {**policy.state_dict(), **(weights or {})}.items()}
     save_file(state, str(path / "model.safetensors"))
     stats = {k: getattr(policy, k).tolist() for k in ("state_mean", "state_std", "action_mean", "action_std")}
     (path / "config.json").write_text(json.dumps({"policy": asdict(policy.cfg), "normalisation": stats}, indent=2))

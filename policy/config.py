@@ -15,16 +15,16 @@ class BackboneConfig:
     """A tiny Qwen3-VL built in code (`path=None`), or real weights loaded from a local folder."""
 
     path: str | None = None
-    hidden_size: int = 64
+    hidden_size: int = 128
     layers: int = 4
     heads: int = 4
     kv_heads: int = 2
-    head_dim: int = 16
-    intermediate_size: int = 128
+    head_dim: int = 32
+    intermediate_size: int = 256
     vision_depth: int = 2
-    vision_hidden: int = 32
+    vision_hidden: int = 64
     patch_size: int = 16
-    image_size: tuple[int, int] = (64, 96)  # each view is resized to this before patching (H, W)
+    image_size: tuple[int, int] = (96, 128)  # each view is resized to this before patching (H, W)
 
     def __post_init__(self) -> None:
         if self.path is None:

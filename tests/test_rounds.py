@@ -54,7 +54,9 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert page.count("data:image/png;base64,") == 2 and "intervention rate" in page
     assert (cwd / result["files"]["intervention"]).stat().st_size > 1000
     bc = result["bc_baseline"]
-    assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 4 + 2 * 2
+    assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 2 * 2
+    bc_lineage = json.loads((cwd / "checkpoints" / "exp-bc" / "round_000" / "lineage.json").read_text())
+    assert bc_lineage["parent"].endswith("exp/round_000")  # the same start as the DAgger chain
     report = hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd)
     assert report.returncode == 0 and json.loads(report.stdout)["rounds"] == rows
 

@@ -70,3 +70,26 @@ def test_torchrun_two_processes_match_one(tmp_path):
     a, b = json.loads((tmp_path / "one.json").read_text()), json.loads((tmp_path / "two.json").read_text())
     assert len(a) == len(b) == 4
     assert b == pytest.approx(a, rel=1e-3)
+
+
+def test_the_checkpoint_holds_the_weight_average_and_the_raw_weights_resume(tmp_path):
+    from safetensors.torch import load_file
+
+    policy = small_policy()
+    start = {k: v.clone() for k, v in policy.state_dict().items()}
+    train(policy, itertools.repeat(global_batch()), TrainConfig(steps=20, lr=1e-3, warmup=2, ema=0.9),
+          out=tmp_path / "ckpt")
+    saved, raw = load_file(str(tmp_path / "ckpt" / "model.safetensors")), load_file(
+        str(tmp_path / "ckpt" / "optimizer.safetensors"))
+    name = "expert.action_out.weight"
+    average, latest = saved[name], raw[f"weights.{name}"]
+    # The average lies between the start and the latest weights, closer to the latest than the start is.
+    assert not torch.equal(average, latest)
+    assert (average - latest).norm() < (start[name] - latest).norm()
+    assert torch.equal(policy.state_dict()[name], average)  # the caller holds what the checkpoint holds
+    plain = small_policy()
+    train(plain, itertools.repeat(global_batch()), TrainConfig(steps=20, lr=1e-3, warmup=2, ema=0.0),
+          out=tmp_path / "plain")
+    plain_saved = load_file(str(tmp_path / "plain" / "model.safetensors"))
+    plain_raw = load_file(str(tmp_path / "plain" / "optimizer.safetensors"))
+    assert torch.equal(plain_saved[name], plain_raw[f"weights.{name}"])  # ema=0: the average is the latest

@@ -168,14 +168,14 @@ class OperatorApp:
         for controls in list(self.controls.values()):
             controls.update(status, self.roles.holder, poses, training)
 
-    def run(self, seconds: float | None = None) -> None:
-        """The control loop, paced to real time, until interrupted (or for `seconds` of wall time)."""
+    def run(self, seconds: float | None = None, stop: threading.Event | None = None) -> None:
+        """The control loop, paced to real time, until interrupted, `stop` is set or `seconds` have passed."""
         dt = 1.0 / self.config.scene.control_hz
         frame_every = max(1, round(self.config.scene.control_hz / self.config.camera_fps))
         mirror_every = max(1, round(self.config.scene.control_hz / self.config.scene_fps))
         panel_every = max(1, round(self.config.scene.control_hz / PANEL_HZ))
         start = next_tick = time.perf_counter()
-        while seconds is None or time.perf_counter() - start < seconds:
+        while (seconds is None or time.perf_counter() - start < seconds) and not (stop and stop.is_set()):
             self.step(render=self.ticks % frame_every == 0, mirror=self.ticks % mirror_every == 0)
             if self.ticks % panel_every == 0:
                 self.refresh_panels()
