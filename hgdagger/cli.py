@@ -310,7 +310,8 @@ def aggregate(
     preset: Annotated[str, typer.Option(help="Policy preset for a fresh policy (round 0 or --from-scratch).")] = "tiny",
     steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 1000,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step (per process).")] = 8,
-    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
+    lr: Annotated[float | None, typer.Option(help="Peak learning rate (default 1e-4 continuing from round N-1, "
+                                              "3e-4 from scratch).")] = None,
     from_scratch: Annotated[bool, typer.Option(help="Train a fresh policy instead of continuing round N-1's.")] = False,
     intervention_weight: Annotated[float, typer.Option(help="Draw each intervention frame this many times as "
                                                        "often as a demonstration frame (IWR); 1 = plain.")] = 1.0,

@@ -23,7 +23,7 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.report import round_report, write_report
-from hgdagger.rounds import aggregate, round_checkpoint
+from hgdagger.rounds import CONTINUE_LR, aggregate, round_checkpoint
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import write_json
@@ -71,7 +71,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
-        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size,
+        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
                         parent=round_checkpoint(cfg.dataset, 0))
     ev = evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),

@@ -93,11 +93,17 @@ def seal_through(ds: Dataset, n: int) -> list[int]:
     return sealed
 
 
-def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8, lr: float = 3e-4,
-              from_scratch: bool = False, intervention_weight: float = 1.0, overwrite: bool = False,
-              progress=None) -> dict:
+FRESH_LR = 3e-4  # peak learning rate of a policy trained from scratch
+CONTINUE_LR = 1e-4  # of a round that continues from the last one: a converged policy re-warmed to the fresh
+# peak lost what it had (measured: the next round's intervention rate rose from 47 % to 60 %)
+
+
+def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8,
+              lr: float | None = None, from_scratch: bool = False, intervention_weight: float = 1.0,
+              overwrite: bool = False, progress=None) -> dict:
     """Seal round `n` (and any open round before it), train on rounds 0..n (D <- D ∪ D_int) from the round n-1
     checkpoint (or a fresh `preset` with `from_scratch`, or for round 0), into `round_checkpoint(path, n)`.
+    `lr` defaults to CONTINUE_LR when continuing and FRESH_LR otherwise.
 
     `intervention_weight` scales how often each intervention frame (rounds >= 1) is drawn relative to a
     demonstration frame (intervention-weighted regression, as in Sirius/IWR); 1 is plain aggregation.
@@ -116,6 +122,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     if (out / "model.safetensors").exists() and not overwrite:
         raise UsageError(f"{out} already holds a checkpoint of round {n}; pass --overwrite to train it again.")
     sealed = seal_through(ds, n)
+    lr = lr if lr is not None else (FRESH_LR if parent is None else CONTINUE_LR)
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
     result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
                              lr=lr, parent=parent, weights=weights, progress=progress)
