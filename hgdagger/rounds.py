@@ -94,8 +94,7 @@ def seal_through(ds: Dataset, n: int) -> list[int]:
 
 
 FRESH_LR = 3e-4  # peak learning rate of a policy trained from scratch
-CONTINUE_LR = 1e-4  # of a round that continues from the last one (re-warmed to the fresh peak, a converged
-# policy got worse: one run's intervention rate rose from 47 % in round 1 to 60 % in round 2)
+CONTINUE_LR = 1e-4  # of a round that continues from the last one: fine-tuning a converged policy
 
 
 def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8,
