@@ -22,7 +22,7 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
         deadline = time.time() + 120
         while time.time() < deadline:
             line = server.stdout.readline()
-            if f"http://localhost:{port}" in line or server.poll() is not None:
+            if f"hgdagger: open http://localhost:{port}" in line or server.poll() is not None:
                 break
         assert server.poll() is None, "serve exited early"
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()

@@ -82,10 +82,14 @@ class OperatorApp:
         self.roles = OperatorRole()
         self.controls: dict[int, ClientControls] = {}
         self.server = viser.ViserServer(host=config.host, port=config.port, label="hgdagger")
-        self.server.gui.configure_theme(control_layout="fixed", control_width="large")
-        self.view = SceneView(self.server, self.scene)
-        self.server.on_client_connect(self._connect)
-        self.server.on_client_disconnect(self._disconnect)
+        try:
+            self.server.gui.configure_theme(control_layout="fixed", control_width="large")
+            self.view = SceneView(self.server, self.scene)
+            self.server.on_client_connect(self._connect)
+            self.server.on_client_disconnect(self._disconnect)
+        except BaseException:  # e.g. Ctrl+C while the scene is sent: the server's thread would keep us alive
+            self.close()
+            raise
         self.ticks = 0
         self.frames_sent = 0
         self.training: str | None = None  # what "Close round & train" is doing, while it runs
@@ -197,7 +201,11 @@ def serve(config: ServeConfig, note: str = "") -> None:
     if config.host not in LOOPBACK:
         print(f"warning: serving on {config.host}: the UI has no authentication; anyone who can reach this "
               "address can watch and control the robot.", file=sys.stderr)
-    app = OperatorApp(config)
+    try:
+        app = OperatorApp(config)
+    except KeyboardInterrupt:
+        print(f"hgdagger: stopped while starting; round {config.round} of {config.dataset} is as it was", flush=True)
+        return
     print(f"hgdagger: open {app.url}  (policy {app.session.policy.name}; recording into round {config.round} of "
           f"{config.dataset}; Ctrl+C stops){note}", flush=True)
     try:
