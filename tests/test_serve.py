@@ -16,7 +16,7 @@ def free_port() -> int:
 
 def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
     port = free_port()  # run in a scratch folder: serve records into datasets/towel there
-    server = subprocess.Popen([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
+    server = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "hgdagger.cli", "serve", "--port", str(port)],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         deadline = time.time() + 120
@@ -35,6 +35,11 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
         assert f"cannot listen on 127.0.0.1:{port}" in second.stderr.strip().splitlines()[-1]
     finally:
         server.send_signal(signal.SIGINT)  # as Ctrl+C: the round is committed on the way out
-        out, _ = server.communicate(timeout=60)
+        try:
+            out, _ = server.communicate(timeout=60)
+        except subprocess.TimeoutExpired:  # a hang: let faulthandler print every thread's stack
+            server.send_signal(signal.SIGABRT)
+            out, _ = server.communicate(timeout=30)
+            raise AssertionError(f"serve did not stop on Ctrl+C:\n{out[-8000:]}") from None
     assert "committed" in out, out
     assert (tmp_path / "datasets" / "towel" / "rounds" / "round_001").is_dir()
