@@ -16,7 +16,8 @@ def free_port() -> int:
 
 def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
     port = free_port()  # run in a scratch folder: serve records into datasets/towel there
-    server = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "hgdagger.cli", "serve", "--port", str(port)],
+    server = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "hgdagger.cli", "serve",
+                               "--port", str(port)],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         deadline = time.time() + 120
