@@ -18,7 +18,9 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
     port = free_port()  # run in a scratch folder: serve records into datasets/towel there
     server = subprocess.Popen([sys.executable, "-X", "faulthandler", "-m", "hgdagger.cli", "serve",
                                "--port", str(port)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path,
+                              # as from a terminal: a test run started in the background inherits SIGINT ignored
+                              preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 120
         while time.time() < deadline:
