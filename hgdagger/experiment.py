@@ -23,7 +23,7 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.report import round_report, write_report
-from hgdagger.rounds import CONTINUE_LR, aggregate, round_checkpoint
+from hgdagger.rounds import CONTINUE_LR, aggregate, load_evaluation, round_checkpoint
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import write_json
@@ -56,6 +56,15 @@ class ExperimentConfig:
             raise UsageError("experiment: the intervention weight must be positive and seeds non-negative.")
 
 
+def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say) -> dict:
+    """The checkpoint's evaluation on the held-out seeds; run only if it holds none yet (a resumed run)."""
+    ev = load_evaluation(checkpoint)
+    if ev is None or (ev["task"], ev["seed"], ev["episodes"]) != (scene.task, cfg.eval_seed, cfg.eval_episodes):
+        say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
+        ev = evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
+    return ev
+
+
 def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> dict:
     bc = cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
@@ -73,7 +82,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             Dataset.open(bc).seal(0)
         train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
                         parent=round_checkpoint(cfg.dataset, 0))
-    ev = evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
+    ev = _evaluated(out, cfg, scene, say)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
             "autonomous_success": ev["success_rate"], "completion_time_s": ev["mean_completion_time"]}
 
@@ -106,8 +115,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
                           intervention_weight=cfg.intervention_weight)
-        say(f"round {r}: evaluating on {cfg.eval_episodes} held-out seeds")
-        evaluate_checkpoint(out, scene, cfg.eval_episodes, cfg.eval_seed)
+        _evaluated(out, cfg, scene, say)
         wall[r] = time.perf_counter() - t0
     rows = round_report(path)
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "wall_seconds_per_round": wall}

@@ -51,7 +51,7 @@ class SceneView:
                 mesh.faces.astype(np.uint32), color=_rgb(m, ids[0]), material="toon3",
                 position=scene.data.xpos[body], wxyz=scene.data.xquat[body],
             )
-            # Flat names: a "/" would nest the nodes, and viser poses a child in its parent's frame.
+            # One level under /robot, not the kinematic tree: viser poses a child in its parent's frame.
             if m.body_weldid[body] != 0:  # links that move; welded to the world ones stay as sent
                 self.links[body] = handle
         faces = scene.cloth_faces()
