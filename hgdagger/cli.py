@@ -81,7 +81,8 @@ def eval_(
 
     def render(r: dict) -> None:
         print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "
-              f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s)")
+              f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s), "
+              f"mean fold progress {r['mean_progress']:.2f}")
 
     _emit(result, as_json, render)
 

@@ -40,9 +40,13 @@ class EpisodeResult:
 
 @dataclass(frozen=True)
 class EvalSummary:
+    """`mean_progress`: the fold's progress at the end of each episode (1.0 on success), averaged; finer
+    grained than the success rate while a policy rarely finishes."""
+
     episodes: int
     success_rate: float
     mean_completion_time: float
+    mean_progress: float
     time_limit: float
     results: tuple[EpisodeResult, ...]
 
@@ -103,6 +107,7 @@ def evaluate(
         episodes=episodes,
         success_rate=float(np.mean([r.success for r in results])) if results else 0.0,
         mean_completion_time=float(np.mean([r.duration for r in results])) if results else limit,
+        mean_progress=float(np.mean([r.progress for r in results])) if results else 0.0,
         time_limit=limit,
         results=tuple(results),
     )
@@ -116,6 +121,6 @@ def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: in
 
     summary = evaluate(config, lambda: PolicyController(checkpoint), episodes, seed, perturb, progress=progress)
     result = {"policy": str(checkpoint), "task": config.task, "seed": seed, "crumple": config.crumple,
-              "perturb": perturb, **summary.to_dict()}
+              "perturb": perturb, "image_size": [config.image_height, config.image_width], **summary.to_dict()}
     save_evaluation(checkpoint, result)
     return result

@@ -45,8 +45,8 @@ def round_report(path: Path) -> list[dict]:
         row = {"round": n, "status": info.status, "frames": info.frames, "collected_with": info.policy,
                **intervention_summary(ds.episode_table(n), ds.schema.fps)}
         ckpt = round_checkpoint(path, n)
-        row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, eval_episodes=None,
-                   train_steps=None, train_seconds=None)
+        row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, autonomous_progress=None,
+                   eval_episodes=None, train_steps=None, train_seconds=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -55,6 +55,7 @@ def round_report(path: Path) -> list[dict]:
             ev = load_evaluation(ckpt)
             if ev is not None:
                 row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
+                           autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
                            eval_episodes=ev["episodes"])
         rows.append(row)
     return rows
@@ -86,8 +87,13 @@ def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
     plt.close(fig)
     evaluated = [r for r in rows if r["autonomous_success"] is not None]
     fig, ax = plt.subplots(figsize=(4.6, 3.4))
-    ax.plot([r["round"] for r in evaluated], [100 * r["autonomous_success"] for r in evaluated], "o-", color="#2e7d32")
-    ax.set(xlabel="checkpoint of round", ylabel="autonomous success (%)", ylim=(-5, 105), title="policy alone")
+    ax.plot([r["round"] for r in evaluated], [100 * r["autonomous_success"] for r in evaluated], "o-", color="#2e7d32",
+            label="success")
+    progressed = [r for r in evaluated if r["autonomous_progress"] is not None]
+    ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
+            color="#558b2f", label="mean fold progress")
+    ax.set(xlabel="checkpoint of round", ylabel="%", ylim=(-5, 105), title="policy alone")
+    ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
     files["success"] = out / "success.png"
@@ -100,7 +106,8 @@ COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", 
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
            ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
-           ("autonomous_success", "autonomous success", "{:.0%}"), ("completion_time_s", "completion (s)", "{:.1f}"),
+           ("autonomous_success", "autonomous success", "{:.0%}"), ("autonomous_progress", "fold progress", "{:.2f}"),
+           ("completion_time_s", "completion (s)", "{:.1f}"),
            ("train_seconds", "train (s)", "{:.0f}")]
 
 

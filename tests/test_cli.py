@@ -22,6 +22,7 @@ def test_eval_expert_reports_success_and_completion_time_as_json():
     expected = sum(e["duration"] for e in out["results"]) / 2
     assert out["mean_completion_time"] == pytest.approx(expected)
     assert all(e["duration"] == out["time_limit"] for e in out["results"] if not e["success"])
+    assert out["mean_progress"] == pytest.approx(sum(e["progress"] for e in out["results"]) / 2)
 
 
 @pytest.mark.parametrize(

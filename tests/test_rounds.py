@@ -39,7 +39,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert [row["round"] for row in rows] == [0, 1, 2]
     for row in rows:
         for key in ("intervention_rate", "takeovers_per_episode", "episodes_with_takeover",
-                    "autonomous_success", "completion_time_s", "train_steps"):
+                    "autonomous_success", "autonomous_progress", "completion_time_s", "train_steps"):
             assert row[key] is not None, (row["round"], key)
     assert rows[0]["intervention_rate"] == 1.0  # demonstrations: every step is the expert's
     for row in rows[1:]:

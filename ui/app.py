@@ -83,7 +83,8 @@ class OperatorApp:
         self.controls: dict[int, ClientControls] = {}
         self.server = viser.ViserServer(host=config.host, port=config.port, label="hgdagger")
         try:
-            self.server.gui.configure_theme(control_layout="fixed", control_width="large")
+            self.server.gui.configure_theme(control_width="large")
+            self.server.gui.main_panel.dock_right()
             self.view = SceneView(self.server, self.scene)
             self.server.on_client_connect(self._connect)
             self.server.on_client_disconnect(self._disconnect)
