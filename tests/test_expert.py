@@ -6,6 +6,7 @@ from hgdagger.evaluate import evaluate, run_episode
 from hgdagger.experts import FoldingExpert
 from hgdagger.experts.random_motion import RandomMotion
 from hgdagger.scene import SceneConfig
+from hgdagger.scene.mjcf import ARMS
 
 
 def test_expert_folds_the_towel(scene):
@@ -13,6 +14,28 @@ def test_expert_folds_the_towel(scene):
     results = [run_episode(scene, expert, seed) for seed in (900, 901, 902)]
     assert all(r.success for r in results), results
     assert all(r.duration < scene.task.time_limit / 2 for r in results)
+
+
+def test_expert_closes_its_grippers_only_at_rest(scene):
+    """What a learner can time: the commanded pinch point stands still for 0.15 s before every close (a close
+    during the descent would be 2 cm off at the descent's speed)."""
+    expert = FoldingExpert()
+    scene.reset(900)
+    expert.reset(scene)
+    pinch, opening = {a: [] for a in ARMS}, {a: [] for a in ARMS}
+    while not (info := scene.step(expert.action(scene))).done:
+        for a in ARMS:
+            pinch[a].append(expert.arms[a].pinch.copy())
+            opening[a].append(expert.arms[a].opening)
+    assert info.outcome.success
+    before = round(0.15 * scene.config.control_hz)
+    closes = 0
+    for a in ARMS:
+        p, o = np.array(pinch[a]), np.array(opening[a])
+        for k in np.flatnonzero(np.diff(o) < 0) + 1:
+            assert np.linalg.norm(p[k] - p[k - before]) < 0.003, (a, k)
+            closes += 1
+    assert closes >= 2  # each arm closed on its corner
 
 
 def test_expert_takes_over_after_random_motion():

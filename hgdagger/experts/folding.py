@@ -38,7 +38,7 @@ class ExpertConfig:
     speed: float = 0.3
     carry_speed: float = 0.2
     reach_tol: float = 0.01
-    dwell: float = 0.3  # s at rest before the gripper closes on a corner or opens over its target
+    dwell: float = 0.3  # s at rest at the bottom, open, before closing: the close never overlaps the descent
     close_time: float = 0.35
     release_time: float = 0.25
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
@@ -134,12 +134,12 @@ class FoldingExpert:
             if holding[arm] is not None and holding[arm] != vertex:
                 goal, opening, speed = here + [0, 0, 0.02], 1.0, cfg.speed  # wrong vertex: let go
             elif job == "retreat":
-                goal, opening, speed = self._retreat(arm, st, here, t), 1.0, cfg.speed
+                goal, opening, speed = self._retreat(arm, st, here), 1.0, cfg.speed
             elif holding[arm] == vertex:
                 partners = [a for a in ARMS if a != arm and jobs.get(a, ("",))[0] == job]
                 lag = max([self.arms[p].angle if holding[p] == jobs[p][1] else np.pi for p in partners],
                           default=0.0)
-                ready = all(self.arms[p].phase in ("settle", "hold", "release") for p in partners)
+                ready = all(self.arms[p].phase in ("settle", "release") for p in partners)
                 # A fold turns the corner about the fold line; a restore carries it from where it was picked.
                 origin = scene.reference[vertex] if job == "fold" else None
                 # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:
@@ -199,14 +199,14 @@ class FoldingExpert:
         together (`ready`: every partner has settled), since a corner released early is dragged by the other.
         """
         cfg = self.config
-        if st.phase not in ("arc", "settle", "hold", "release"):
+        if st.phase not in ("arc", "settle", "release"):
             st.origin = here.copy() if origin is None else origin
         origin = st.origin
         mid = (origin + dest) / 2
         radius = max(float(np.linalg.norm(dest[:2] - origin[:2])) / 2, 1e-3)
         u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
         place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
-        if st.phase not in ("arc", "settle", "hold", "release"):
+        if st.phase not in ("arc", "settle", "release"):
             along = float(np.dot(here[:2] - mid[:2], u[:2])) / radius
             st.angle = float(np.arccos(np.clip(along, -1.0, 1.0)))
             self._enter(st, "arc", t)
@@ -220,21 +220,11 @@ class FoldingExpert:
             return point, 0.0, cfg.speed
         if st.phase == "settle":
             if ready and (np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0):
-                self._enter(st, "hold", t)
-            return place, 0.0, cfg.speed * 0.3
-        if st.phase == "hold":
-            if t - st.since >= cfg.dwell:
                 self._enter(st, "release", t)
             return place, 0.0, cfg.speed * 0.3
         return place, 1.0, cfg.speed * 0.3
 
-    def _retreat(self, arm: str, st: _Arm, here: np.ndarray, t: float) -> np.ndarray:
-        if st.phase == "":  # the fingers open in place first: rising while they open drags the cloth back
-            st.phase, st.since, st.origin = "let go", t, here.copy()
-        if st.phase == "let go":
-            if t - st.since < self.config.release_time:
-                return st.origin
-            st.phase = ""
+    def _retreat(self, arm: str, st: _Arm, here: np.ndarray) -> np.ndarray:
         if st.phase != "back":
             st.phase = "up" if here[2] < self.config.hover + 0.03 else "back"
         if st.phase == "up":
