@@ -57,7 +57,7 @@ def eval_(
     """
     from rich.progress import Progress
 
-    from hgdagger.evaluate import evaluate, evaluate_checkpoint
+    from hgdagger.evaluate import evaluate, evaluate_checkpoint, evaluation_record
     from hgdagger.experts import FoldingExpert
     from hgdagger.scene import SceneConfig, get_task
 
@@ -74,8 +74,7 @@ def eval_(
         if policy == "expert":
             summary = evaluate(config, lambda: FoldingExpert(scene_config=config), episodes, seed, perturb,
                                progress=advance)
-            result = {"policy": policy, "task": task, "seed": seed, "crumple": crumple, "perturb": perturb,
-                      **summary.to_dict()}
+            result = evaluation_record(policy, config, seed, perturb, summary)
         else:  # a checkpoint's figures are also kept in its folder
             result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance)
 

@@ -113,6 +113,12 @@ def evaluate(
     )
 
 
+def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: float, summary: EvalSummary) -> dict:
+    """What `hgdagger eval` prints and a checkpoint keeps: the run's settings and its summary."""
+    return {"policy": policy, "task": config.task, "seed": seed, "crumple": config.crumple, "perturb": perturb,
+            "image_size": [config.image_height, config.image_width], **summary.to_dict()}
+
+
 def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int, perturb: float = 0.0,
                         progress: Callable[[EpisodeResult], None] | None = None) -> dict:
     """`evaluate` a checkpoint folder (chunks executed synchronously) and keep the summary in its folder."""
@@ -120,7 +126,6 @@ def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: in
     from hgdagger.rounds import save_evaluation
 
     summary = evaluate(config, lambda: PolicyController(checkpoint), episodes, seed, perturb, progress=progress)
-    result = {"policy": str(checkpoint), "task": config.task, "seed": seed, "crumple": config.crumple,
-              "perturb": perturb, "image_size": [config.image_height, config.image_width], **summary.to_dict()}
+    result = evaluation_record(str(checkpoint), config, seed, perturb, summary)
     save_evaluation(checkpoint, result)
     return result

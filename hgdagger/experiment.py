@@ -58,9 +58,9 @@ class ExperimentConfig:
 
 def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say) -> dict:
     """The checkpoint's evaluation on the held-out seeds; run only if it holds none yet (a resumed run)."""
-    ev = load_evaluation(checkpoint)
-    wanted = (scene.task, cfg.eval_seed, cfg.eval_episodes, [scene.image_height, scene.image_width])
-    if ev is None or (ev["task"], ev["seed"], ev["episodes"], ev.get("image_size")) != wanted:
+    ev = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
+                         image_size=[scene.image_height, scene.image_width])
+    if ev is None:
         say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
         ev = evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
     return ev
@@ -85,7 +85,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
                         parent=round_checkpoint(cfg.dataset, 0))
     ev = _evaluated(out, cfg, scene, say)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
-            "autonomous_success": ev["success_rate"], "autonomous_progress": ev.get("mean_progress"),
+            "autonomous_success": ev["success_rate"], "autonomous_progress": ev["mean_progress"],
             "completion_time_s": ev["mean_completion_time"]}
 
 

@@ -49,11 +49,13 @@ def save_evaluation(checkpoint: Path, result: dict) -> None:
     write_json(path, [*kept, summary])
 
 
-def load_evaluation(checkpoint: Path) -> dict | None:
-    """The newest plain evaluation (no crumple, no perturbation) of a checkpoint, or None."""
+def load_evaluation(checkpoint: Path, **match) -> dict | None:
+    """The newest plain evaluation (no crumple, no perturbation) of a checkpoint whose fields equal `match`
+    (e.g. seed=5000, episodes=20), or None."""
     path = checkpoint / EVALUATIONS
     kept = read_json(path, "evaluation log") if path.exists() else []
-    plain = [e for e in kept if not e["crumple"] and not e["perturb"]]
+    plain = [e for e in kept if not e["crumple"] and not e["perturb"]
+             and all(e.get(k) == v for k, v in match.items())]
     return plain[-1] if plain else None
 
 
