@@ -18,6 +18,7 @@ from hgdagger.errors import HgdaggerError, UsageError
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Human-gated DAgger for a flow-matching VLA folding cloth in MuJoCo.")
 _state = {"debug": False}
+DRAWS_HELP = "Flow noise draws per sample and backbone pass (more signal per step for a little more time)."
 
 
 @app.callback()
@@ -281,6 +282,7 @@ def train_cmd(
     steps: Annotated[int, typer.Option(min=1, help="Optimiser steps.")] = 2000,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
     lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
+    draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     resume: Annotated[bool, typer.Option(help="Resume an interrupted run in --out.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -296,7 +298,7 @@ def train_cmd(
                   TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
         job = bar.add_task(f"train -> {out}", total=steps, loss=float("nan"))
         result = train_on_rounds(path, chosen, out, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
-                                 parent=parent, resume=resume,
+                                 parent=parent, resume=resume, draws=draws,
                                  progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
                                            f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
@@ -316,6 +318,7 @@ def aggregate(
     intervention_weight: Annotated[float, typer.Option(help="Draw each intervention frame this many times as "
                                                        "often as a demonstration frame (IWR); 1 = plain.")] = 1.0,
     overwrite: Annotated[bool, typer.Option(help="Train round N's checkpoint again if it exists.")] = False,
+    draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     nproc: Annotated[int, typer.Option(min=1, help="Processes (GPUs) to train on, through torchrun.")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -350,7 +353,7 @@ def aggregate(
         job = bar.add_task(f"aggregate rounds 0..{round_number} -> {out}", total=steps, loss=float("nan"))
         result = run(path, round_number, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
                      from_scratch=from_scratch, intervention_weight=intervention_weight, overwrite=overwrite,
-                     progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
+                     draws=draws, progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     if not first_rank:
         return
     _emit(result, as_json, lambda r: print(
@@ -397,6 +400,7 @@ def experiment(
     bc_steps: Annotated[int, typer.Option(min=1, help="Training steps of round 0 (behaviour cloning).")] = 6000,
     round_steps: Annotated[int, typer.Option(min=1, help="Training steps of each later round.")] = 1500,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
+    draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round.")] = 20,
     eval_seed: Annotated[int, typer.Option(min=0, help="First held-out evaluation seed.")] = 5000,
     intervention_weight: Annotated[float, typer.Option(help="IWR weight of intervention frames.")] = 1.0,
@@ -410,7 +414,7 @@ def experiment(
 
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
-                           batch_size=batch_size, eval_episodes=eval_episodes, eval_seed=eval_seed,
+                           batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, baseline=baseline,
                            image_size=_image_size(image_size))
     result = run_experiment(cfg, say=(lambda m: print(m, file=sys.stderr)) if as_json else print)

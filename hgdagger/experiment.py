@@ -39,6 +39,7 @@ class ExperimentConfig:
     bc_steps: int = 6000  # round 0's behaviour cloning
     round_steps: int = 1500  # each later round continues from the previous checkpoint this many steps
     batch_size: int = 8
+    draws: int = 1  # flow noise draws per sample (policy.train.TrainConfig.draws)
     eval_episodes: int = 20
     eval_seed: int = 5000  # held out: demonstrations use seeds from `seed`, collection from 1000 + 1000 r
     seed: int = 0
@@ -48,7 +49,7 @@ class ExperimentConfig:
 
     def __post_init__(self) -> None:
         counts = ("rounds", "demo_episodes", "episodes_per_round", "bc_steps", "round_steps", "batch_size",
-                  "eval_episodes")
+                  "draws", "eval_episodes")
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
@@ -82,7 +83,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
         train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
-                        parent=round_checkpoint(cfg.dataset, 0))
+                        parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws)
     ev = _evaluated(out, cfg, scene, say)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
             "autonomous_success": ev["success_rate"], "autonomous_progress": ev["mean_progress"],
@@ -116,7 +117,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 steps = cfg.bc_steps if r == 0 else cfg.round_steps
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
-                          intervention_weight=cfg.intervention_weight)
+                          intervention_weight=cfg.intervention_weight, draws=cfg.draws)
         _evaluated(out, cfg, scene, say)
         wall[r] = time.perf_counter() - t0
     rows = round_report(path)

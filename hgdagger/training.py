@@ -46,7 +46,7 @@ def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, came
 
 def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "tiny", steps: int = 1000,
                     batch_size: int = 8, lr: float = 3e-4, parent: Path | None = None,
-                    weights: dict[int, float] | None = None, resume: bool = False,
+                    weights: dict[int, float] | None = None, resume: bool = False, draws: int = 1,
                     progress: Callable[[int, float], None] | None = None) -> dict:
     """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage."""
     ds = Dataset.open(dataset)
@@ -76,7 +76,8 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
                "parent": str(parent) if parent else None, "preset": cfg.name, "batch_size": batch_size,
                "frames": len(sampler), "weights": weights, "started": time.time()}
     losses = train(policy, batches(sampler, ds.schema.tasks, batch_size, cameras),
-                   TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5)),
+                   TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5),
+                               draws=draws),
                    out=out, resume=resume, lineage=lineage, progress=progress)
     return {"checkpoint": str(out), "steps": len(losses), "first_loss": losses[0], "last_loss": losses[-1],
             "frames": len(sampler), "rounds": rounds}

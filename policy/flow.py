@@ -38,13 +38,17 @@ def sample_delay(batch: int, max_delay: int, device=None) -> torch.Tensor:
 
 def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], state: torch.Tensor,
               actions: torch.Tensor, valid: torch.Tensor, delay: torch.Tensor, noise: torch.Tensor | None = None,
-              t: torch.Tensor | None = None, net=None) -> tuple[torch.Tensor, torch.Tensor]:
+              t: torch.Tensor | None = None, net=None, draws: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean squared velocity error over the postfix tokens that are real (not padding).
 
     images (B, V, h, w, 3) uint8; state (B, S) and actions (B, H, A) in physical units; valid (B, H) bool;
     delay (B,) prefix lengths. `net` runs the forward pass (default: the policy itself; the trainer passes
-    its DistributedDataParallel wrapper). Returns (loss, per-token loss (B, H), zero on prefix and padding).
+    its DistributedDataParallel wrapper). `draws` > 1 takes that many noise/time draws per example from one
+    backbone pass (the backbone is most of a step's cost); `noise` and `t` are then (B * draws, ...), each
+    example's draws in a row. Returns (loss, per-token loss (B * draws, H), zero on prefix and padding).
     """
+    if draws > 1:
+        state, actions, valid, delay = (x.repeat_interleave(draws, dim=0) for x in (state, actions, valid, delay))
     bsz, horizon, _ = actions.shape
     a = (actions - policy.action_mean) / policy.action_std
     s = (state - policy.state_mean) / policy.state_std

@@ -73,6 +73,14 @@ class Prefix:
                  next_position: torch.Tensor) -> None:
         self.keys, self.values, self.mask, self.next_position = keys, values, mask, next_position
 
+    def repeat(self, k: int) -> Prefix:
+        """Each example's prefix k times in a row (batch B -> B * k), for k noise draws per observation."""
+        def rep(x: torch.Tensor) -> torch.Tensor:
+            return x.repeat_interleave(k, dim=0)
+
+        return Prefix([rep(x) for x in self.keys], [rep(x) for x in self.values], rep(self.mask),
+                      rep(self.next_position))
+
 
 class Backbone(nn.Module):
     """Qwen3-VL: three views and the instruction -> prefix K/V of every layer, in one pass.
@@ -232,5 +240,11 @@ class VLAPolicy(nn.Module):
 
     def forward(self, images: torch.Tensor, instructions: list[str], state: torch.Tensor, actions: torch.Tensor,
                 times: torch.Tensor) -> torch.Tensor:
-        """One velocity evaluation from scratch (backbone + expert), normalised units; what training calls."""
-        return self.expert(self.backbone(images, instructions), state, actions, times)
+        """One velocity evaluation from scratch (backbone + expert), normalised units; what training calls.
+
+        With k times as many rows in state/actions/times as images (k noise draws per observation, each
+        example's draws in a row), the backbone runs once per observation and its prefix is repeated k times.
+        """
+        prefix = self.backbone(images, instructions)
+        draws = actions.shape[0] // images.shape[0]
+        return self.expert(prefix.repeat(draws) if draws > 1 else prefix, state, actions, times)

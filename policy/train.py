@@ -43,11 +43,12 @@ class TrainConfig:
     checkpoint_every: int = 0  # 0: only at the end
     amp: str = "auto"  # auto: bf16 autocast on CUDA when supported, none on CPU; "bf16" | "off"
     ema: float = 0.999  # weight average decay (0: off); it ramps up as (1 + step) / (10 + step) early on
+    draws: int = 1  # flow noise/time draws per example and backbone pass
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.accumulate < 1 or self.lr <= 0:
-            raise PolicyConfigError("steps and accumulate must be >= 1 and lr > 0.")
+        if self.steps < 1 or self.accumulate < 1 or self.draws < 1 or self.lr <= 0:
+            raise PolicyConfigError("steps, accumulate and draws must be >= 1 and lr > 0.")
         if self.amp not in ("auto", "bf16", "off"):
             raise PolicyConfigError(f"amp must be auto, bf16 or off, not {self.amp!r}.")
         if not 0.0 <= self.ema < 1.0:
@@ -138,7 +139,7 @@ def train(policy: VLAPolicy, batches: Iterator[dict], cfg: TrainConfig, out: Pat
                 loss, _ = flow_loss(policy, batch["images"].to(device), batch["instructions"],
                                     batch["state"].to(device), batch["actions"].to(device),
                                     batch["valid"].to(device), delay.to(device), noise=batch.get("noise"),
-                                    t=batch.get("t"), net=model)
+                                    t=batch.get("t"), net=model, draws=cfg.draws)
             (loss / cfg.accumulate).backward()
             total += loss.item() / cfg.accumulate
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)

@@ -68,6 +68,24 @@ def test_committed_prefix_carries_no_loss_and_its_targets_do_not_matter(policy, 
     assert torch.equal(loss, loss2) and torch.equal(per_token, per2)
 
 
+def test_several_noise_draws_share_one_backbone_pass_and_equal_the_repeated_batch(policy, batch):
+    k, delay = 3, torch.tensor([5, 0])
+    g = torch.Generator().manual_seed(6)
+    noise, t = torch.randn(B * k, H, A, generator=g), torch.rand(B * k, generator=g)
+    calls = []
+    hook = policy.backbone.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    try:
+        loss, per_token = flow_loss(policy, **batch, delay=delay, noise=noise, t=t, draws=k)
+    finally:
+        hook.remove()
+    assert calls == [B] and per_token.shape == (B * k, H)
+    # The same draws with every example copied k times in a row (k backbone passes' worth of work).
+    repeated = {key: (v.repeat_interleave(k, 0) if torch.is_tensor(v) else [x for x in v for _ in range(k)])
+                for key, v in batch.items()}
+    expected, per_expected = flow_loss(policy, **repeated, delay=delay.repeat_interleave(k), noise=noise, t=t)
+    assert torch.allclose(loss, expected, atol=1e-6) and torch.allclose(per_token, per_expected, atol=1e-6)
+
+
 def test_inference_returns_the_committed_prefix_exactly(policy, batch):
     committed = batch["actions"][:, :9] * 3.7 + 0.1
     out = sample_actions(policy.eval(), batch["images"], batch["instructions"], batch["state"], committed=committed)
