@@ -378,14 +378,18 @@ def report(
     result = {"dataset": str(path), "rounds": rows, "files": {k: str(v) for k, v in files.items()}}
 
     def render(r: dict) -> None:
+        from rich import box
         from rich.console import Console
         from rich.table import Table
 
-        table = Table(title=f"{r['dataset']}: DAgger rounds")
-        for _, title, _ in COLUMNS:
-            table.add_column(title, justify="right")
-        for row in r["rounds"]:
-            table.add_row(*(cell(row, k, f) for k, _, f in COLUMNS))
+        # Figures are never cut short: each column is as wide as its widest value; titles wrap instead.
+        cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in r["rounds"]]
+        table = Table(title=f"{r['dataset']}: DAgger rounds", box=box.SIMPLE_HEAD, padding=(0, 0))
+        for i, (_, title, _) in enumerate(COLUMNS):
+            widest = max((len(c[i]) for c in cells), default=1)
+            table.add_column(title, justify="right", min_width=widest, overflow="fold")
+        for c in cells:
+            table.add_row(*c)
         Console().print(table)
         print(f"plots and page: {r['files']['html']}")
 

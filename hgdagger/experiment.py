@@ -23,7 +23,7 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.report import round_report, write_report
-from hgdagger.rounds import CONTINUE_LR, aggregate, load_evaluation, round_checkpoint
+from hgdagger.rounds import CONTINUE_LR, aggregate, interrupted, load_evaluation, round_checkpoint
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import write_json
@@ -78,12 +78,12 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)
         seed += 1
     out = round_checkpoint(bc, 0)
-    if not (out / "model.safetensors").exists():
+    if not (out / "model.safetensors").exists() or interrupted(out):
         say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
         train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
-                        parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws)
+                        parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
     ev = _evaluated(out, cfg, scene, say)
     return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
             "autonomous_success": ev["success_rate"], "autonomous_progress": ev["mean_progress"],
@@ -109,7 +109,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
                         seed=1000 * (r + 1) + done)
         out = round_checkpoint(path, r)
-        if not (out / "model.safetensors").exists():
+        if not (out / "model.safetensors").exists() or interrupted(out):  # aggregate resumes a cut-short run
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn
                 Dataset.open(path).seal(r)
                 shutil.copytree(round_checkpoint(path, r - 1), out)

@@ -20,17 +20,25 @@ from hgdagger.store.schema import read_json
 
 
 def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dict:
-    """The intervention metrics of one round's episode table (DESIGN.md, 'Intervention metrics')."""
+    """The intervention metrics of one round's episode table (DESIGN.md, 'Intervention metrics').
+
+    An episode the operator held from its first step to its last is a demonstration: it counts in the
+    intervention rate (all its steps are human), but not in the takeover metrics, which describe how often
+    and how soon the operator had to step in on the policy. They are None for a round of demonstrations.
+    """
     steps, human = np.asarray(table["steps"]), np.asarray(table["human_steps"])
     takeovers, first = np.asarray(table["takeovers"]), np.asarray(table["first_takeover_step"])
-    n, taken = len(steps), first >= 0
+    demo = (first == 0) & (human == steps)
+    gated, n = ~demo, len(steps)
+    taken = gated & (first >= 0)
     return {
         "episodes": n,
+        "demonstrations": int(demo.sum()),
         "steps": int(steps.sum()),
         "human_steps": int(human.sum()),
         "intervention_rate": float(human.sum() / steps.sum()) if steps.sum() else None,
-        "takeovers_per_episode": float(takeovers.mean()) if n else None,
-        "episodes_with_takeover": float((takeovers > 0).mean()) if n else None,
+        "takeovers_per_episode": float(takeovers[gated].mean()) if gated.any() else None,
+        "episodes_with_takeover": float((takeovers[gated] > 0).mean()) if gated.any() else None,
         "mean_time_to_first_takeover_s": float(first[taken].mean() / fps) if taken.any() else None,
         "success_rate": float(np.mean(table["success"])) if n else None,
     }

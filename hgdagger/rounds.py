@@ -22,10 +22,19 @@ def round_checkpoint(dataset: Path, n: int) -> Path:
     return checkpoint_root(dataset) / f"round_{n:03d}"
 
 
+def interrupted(checkpoint: Path) -> bool:
+    """Whether `checkpoint` is the last periodic checkpoint of a training run that did not finish."""
+    lineage = checkpoint / "lineage.json"
+    if not (checkpoint / "model.safetensors").exists() or not lineage.exists():
+        return False
+    info = read_json(lineage, "checkpoint lineage")
+    return int(info.get("steps", 0)) < int(info.get("train", {}).get("steps", 0))
+
+
 def latest_checkpoint(dataset: Path) -> Path | None:
-    """The checkpoint of the highest aggregated round of `dataset`, or None."""
+    """The checkpoint of the highest aggregated round of `dataset` whose training finished, or None."""
     rounds = checkpoint_root(dataset).glob("round_[0-9][0-9][0-9]")
-    found = sorted(p for p in rounds if (p / "model.safetensors").exists())
+    found = sorted(p for p in rounds if (p / "model.safetensors").exists() and not interrupted(p))
     return found[-1] if found else None
 
 
@@ -108,6 +117,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
 
     `intervention_weight` scales how often each intervention frame (rounds >= 1) is drawn relative to a
     demonstration frame (intervention-weighted regression, as in Sirius/IWR); 1 is plain aggregation.
+    A run of round n that was cut short (its folder holds a periodic checkpoint) is resumed, not refused.
     """
     from hgdagger.training import train_on_rounds  # torch is imported only when training
 
@@ -119,13 +129,18 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     if parent is not None and not (parent / "model.safetensors").exists():
         raise UsageError(f"no checkpoint of round {n - 1} at {parent} to continue from; run `hgdagger aggregate "
                          f"--round {n - 1}` first, or pass --from-scratch.")
+    if parent is not None and interrupted(parent):
+        raise UsageError(f"the training of round {n - 1} at {parent} was cut short; run `hgdagger aggregate "
+                         f"--round {n - 1}` again to finish it first.")
     out = round_checkpoint(path, n)
-    if (out / "model.safetensors").exists() and not overwrite:
+    resume = interrupted(out) and not overwrite  # a run cut short (a crash, a kill) continues where it stopped
+    if (out / "model.safetensors").exists() and not (overwrite or resume):
         raise UsageError(f"{out} already holds a checkpoint of round {n}; pass --overwrite to train it again.")
     sealed = seal_through(ds, n)
     lr = lr if lr is not None else (FRESH_LR if parent is None else CONTINUE_LR)
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
     result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
-                             lr=lr, parent=parent, weights=weights, draws=draws, progress=progress)
-    return {**result, "round": n, "sealed": sealed, "parent": str(parent) if parent else None,
+                             lr=lr, parent=parent, weights=weights, draws=draws, resume=resume,
+                             progress=progress)
+    return {**result, "round": n, "sealed": sealed, "parent": str(parent) if parent else None, "resumed": resume,
             "hashes": {str(k): ds.info(k).hash for k in range(n + 1)}}

@@ -2,9 +2,11 @@
 aggregate's refusals (exit 2, nothing written)."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -12,9 +14,9 @@ import pytest
 from hgdagger.store import Dataset
 
 
-def hgdagger(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+def hgdagger(*args: str, cwd: Path, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hgdagger.cli", *args], capture_output=True, text=True,
-                          timeout=900, cwd=cwd)
+                          timeout=900, cwd=cwd, env=None if env is None else {**os.environ, **env})
 
 
 def refused(r: subprocess.CompletedProcess, needle: str) -> None:
@@ -38,12 +40,16 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     rows = result["rounds"]
     assert [row["round"] for row in rows] == [0, 1, 2]
     for row in rows:
-        for key in ("intervention_rate", "takeovers_per_episode", "episodes_with_takeover",
-                    "autonomous_success", "autonomous_progress", "completion_time_s", "train_steps"):
+        for key in ("intervention_rate", "autonomous_success", "autonomous_progress", "completion_time_s",
+                    "train_steps"):
             assert row[key] is not None, (row["round"], key)
-    assert rows[0]["intervention_rate"] == 1.0  # demonstrations: every step is the expert's
+    # Demonstrations: every step is the expert's, and no takeover of a policy happened.
+    assert rows[0]["intervention_rate"] == 1.0 and rows[0]["demonstrations"] == rows[0]["episodes"] == 2
+    assert rows[0]["takeovers_per_episode"] is None and rows[0]["mean_time_to_first_takeover_s"] is None
     for row in rows[1:]:
-        assert 0 < row["intervention_rate"] < 1 and row["mean_time_to_first_takeover_s"] is not None
+        assert 0 < row["intervention_rate"] < 1 and row["demonstrations"] == 0
+        assert row["takeovers_per_episode"] >= 1 and row["episodes_with_takeover"] > 0
+        assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 20.0 or row["autonomous_success"] > 0  # failures count as the limit
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
     hashes = {str(n): manifest["rounds"][str(n)]["hash"] for n in range(3)}
@@ -59,6 +65,13 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert bc_lineage["parent"].endswith("exp/round_000")  # the same start as the DAgger chain
     report = hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd)
     assert report.returncode == 0 and json.loads(report.stdout)["rounds"] == rows
+    # In an 80-column terminal the table's titles wrap, but every figure is printed whole.
+    narrow = hgdagger("report", "--dataset", "./exp", cwd=cwd, env={"COLUMNS": "80"})
+    assert narrow.returncode == 0 and max(len(line) for line in narrow.stdout.splitlines()) <= 80
+    printed = [line.split() for line in narrow.stdout.splitlines()]
+    for row in rows:
+        lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
+        assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
 
 
 def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
@@ -81,3 +94,31 @@ def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--from-scratch", cwd=work),
             "changed after it was sealed")
     assert sorted(p.name for p in work.rglob("*")) == before
+
+
+def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
+    cwd, _ = experiment
+    work = tmp_path / "work"
+    shutil.copytree(cwd / "exp", work / "exp")
+    shutil.copytree(cwd / "checkpoints", work / "checkpoints")
+    shutil.rmtree(work / "checkpoints" / "exp" / "round_002")
+    lineage = work / "checkpoints" / "exp" / "round_002" / "lineage.json"
+    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "200",
+            "--json"]
+    run = subprocess.Popen(args, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:  # killed (no chance to clean up) once the first periodic checkpoint is in place
+        deadline = time.monotonic() + 600
+        while not lineage.exists() and run.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        run.kill()
+        run.wait()
+    cut = json.loads(lineage.read_text())
+    assert 0 < cut["steps"] < 200, cut["steps"]  # a checkpoint of the unfinished run
+    # Not refused as "already holds a checkpoint": the run goes on from its step and keeps its losses.
+    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "200", "--json", cwd=work)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["resumed"] is True
+    done = json.loads(lineage.read_text())
+    assert done["steps"] == 200 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
+    refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
