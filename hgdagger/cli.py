@@ -382,15 +382,19 @@ def report(
         from rich.console import Console
         from rich.table import Table
 
-        # Figures are never cut short: each column is as wide as its widest value; titles wrap instead.
+        # Figures are never cut short: each column is at least as wide as its widest value, and as its
+        # longest title word where the terminal has the room; titles wrap instead.
         cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in r["rounds"]]
+        values = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]
+        words = [max(v, *(len(w) for w in title.split())) for v, (_, title, _) in zip(values, COLUMNS, strict=True)]
+        console = Console()
+        widths = words if sum(words) + len(words) <= console.width else values
         table = Table(title=f"{r['dataset']}: DAgger rounds", box=box.SIMPLE_HEAD, padding=(0, 0))
-        for i, (_, title, _) in enumerate(COLUMNS):
-            widest = max((len(c[i]) for c in cells), default=1)
-            table.add_column(title, justify="right", min_width=widest, overflow="fold")
+        for width, (_, title, _) in zip(widths, COLUMNS, strict=True):
+            table.add_column(title, justify="right", min_width=width, overflow="fold")
         for c in cells:
             table.add_row(*c)
-        Console().print(table)
+        console.print(table)
         print(f"plots and page: {r['files']['html']}")
 
     _emit(result, as_json, render)

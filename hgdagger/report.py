@@ -101,6 +101,7 @@ def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
     ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
             color="#558b2f", label="mean fold progress")
     ax.set(xlabel="checkpoint of round", ylabel="%", ylim=(-5, 105), title="policy alone")
+    ax.set_xticks([r["round"] for r in evaluated])
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()

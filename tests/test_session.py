@@ -119,20 +119,6 @@ def test_the_simulated_operator_leaves_the_expert_alone(scene):
     assert session.results[0]["success"] and session.results[0]["human_steps"] == 0
 
 
-def test_the_simulated_operator_lets_a_policy_reach_before_calling_a_stall(scene, checkpoint):
-    # A real tiny policy that stays near home: it never makes the fold's first progress.
-    gating = GatingConfig(stall_time=0.5, first_progress_time=1.5, empty_grip_time=30.0, drift_limit=1.0)
-    operator = ScriptedOperator(gating, scene_config=CONFIG)
-    session = Session(scene, PolicyController(checkpoint), operator, seed=3)
-    decision = None
-    while decision is None and scene.t < 5.0:
-        decision = operator.decide(scene, session.last_info, session.gate)
-        if decision is None:
-            session.tick()
-    assert decision == "take_over" and operator.reason == "stall"
-    assert scene.t == pytest.approx(gating.first_progress_time, abs=1.5 / CONFIG.control_hz)  # not stall_time
-
-
 def test_collect_writes_a_round_whose_episode_log_gives_the_intervention_rate(tmp_path):
     path = tmp_path / "towel"
     r = hgdagger("collect", "--operator", "scripted", "--policy", "noisy-expert", "--round", "1", "--episodes", "2",

@@ -3,10 +3,7 @@
 Every tick `decide(scene, info, gate)` looks at the state and says whether to take over or release. It takes
 over when the policy is off track, for the first of these reasons:
 
-- `stall`: the fold's progress has not risen by `stall_gain` for `stall_time` s, or, before it has risen
-  at all in the episode, for `first_progress_time` s (reaching, grasping and lifting come before any
-  progress: the expert needs about 2.5 s of them, a policy more, and a human would not step in on a policy
-  that is still reaching for the cloth);
+- `stall`: the fold's progress has not risen by `stall_gain` for `stall_time` s;
 - `missed grasp`: a gripper has been commanded shut on nothing for `empty_grip_time` s;
 - `cloth dragged`: the corners the fold lays onto have moved more than `drift_limit` from their places
   (the scripted expert never drags them by more than 5 mm; success allows 30 mm);
@@ -40,7 +37,6 @@ class GatingConfig:
 
     stall_time: float = 3.0
     stall_gain: float = 0.05
-    first_progress_time: float = 6.0
     empty_grip_time: float = 1.0
     drift_limit: float = 0.02
     edge_margin: float = 0.03
@@ -105,7 +101,7 @@ class ScriptedOperator:
             self._empty_since[arm] = (t if since is None else since) if empty else None
             if empty and t - self._empty_since[arm] >= cfg.empty_grip_time - 1e-9:
                 reason = "missed grasp"
-        if t - self._best_at >= (cfg.stall_time if self._best > 0 else cfg.first_progress_time) - 1e-9:
+        if t - self._best_at >= cfg.stall_time - 1e-9:
             reason = "stall"
         if info is not None and info.outcome.drift > cfg.drift_limit:
             reason = "cloth dragged"
