@@ -79,7 +79,7 @@ def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
     dagger = [r for r in rows if r["round"] >= 1 and r["intervention_rate"] is not None]
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
     ax[0].plot([r["round"] for r in dagger], [100 * r["intervention_rate"] for r in dagger], "o-", color="#c62828")
-    ax[0].set(xlabel="round", ylabel="intervention rate (%)", title="human steps / all steps")
+    ax[0].set(xlabel="round", ylabel="intervention rate (%)", title="human steps / all steps", ylim=(0, 100))
     ax[1].plot([r["round"] for r in dagger], [r["takeovers_per_episode"] for r in dagger], "o-", color="#6a1b9a",
                label="takeovers / episode")
     ax[1].plot([r["round"] for r in dagger], [r["episodes_with_takeover"] for r in dagger], "s--", color="#ef6c00",
