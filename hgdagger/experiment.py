@@ -23,7 +23,7 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.report import round_report, write_report
-from hgdagger.rounds import CONTINUE_LR, aggregate, interrupted, load_evaluation, round_checkpoint
+from hgdagger.rounds import CONTINUE_LR, aggregate, finished, interrupted, load_evaluation, round_checkpoint
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import write_json
@@ -78,7 +78,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)
         seed += 1
     out = round_checkpoint(bc, 0)
-    if not (out / "model.safetensors").exists() or interrupted(out):
+    if not finished(out):
         say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
@@ -109,7 +109,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
                         seed=1000 * (r + 1) + done)
         out = round_checkpoint(path, r)
-        if not (out / "model.safetensors").exists() or interrupted(out):  # aggregate resumes a cut-short run
+        if not finished(out):  # aggregate resumes a run that was cut short
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn
                 Dataset.open(path).seal(r)
                 shutil.copytree(round_checkpoint(path, r - 1), out)

@@ -31,10 +31,14 @@ def interrupted(checkpoint: Path) -> bool:
     return int(info.get("steps", 0)) < int(info.get("train", {}).get("steps", 0))
 
 
+def finished(checkpoint: Path) -> bool:
+    """Whether `checkpoint` holds a model whose training ran to its end."""
+    return (checkpoint / "model.safetensors").exists() and not interrupted(checkpoint)
+
+
 def latest_checkpoint(dataset: Path) -> Path | None:
     """The checkpoint of the highest aggregated round of `dataset` whose training finished, or None."""
-    rounds = checkpoint_root(dataset).glob("round_[0-9][0-9][0-9]")
-    found = sorted(p for p in rounds if (p / "model.safetensors").exists() and not interrupted(p))
+    found = sorted(p for p in checkpoint_root(dataset).glob("round_[0-9][0-9][0-9]") if finished(p))
     return found[-1] if found else None
 
 
