@@ -50,6 +50,9 @@ def eval_(
     crumple: Annotated[bool, typer.Option(help="Drop the cloth from a height before each episode.")] = False,
     perturb: Annotated[float, typer.Option(min=0.0, help="Seconds of random arm motion before the policy.")] = 0.0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    commit: Annotated[int | None, typer.Option(
+        min=0, help="Planned actions a checkpoint keeps at each replan (0: redraw the whole chunk; "
+                    "default: its longest trained RTC delay).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Run headless episodes; report success rate and mean completion time (failures count as the limit).
@@ -77,7 +80,8 @@ def eval_(
                                progress=advance)
             result = evaluation_record(policy, config, seed, perturb, summary)
         else:  # a checkpoint's figures are also kept in its folder
-            result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance)
+            result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance,
+                                         commit=commit)
 
     def render(r: dict) -> None:
         print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "

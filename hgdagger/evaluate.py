@@ -113,19 +113,22 @@ def evaluate(
     )
 
 
-def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: float, summary: EvalSummary) -> dict:
+def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: float, summary: EvalSummary,
+                      commit: int | None = None) -> dict:
     """What `hgdagger eval` prints and a checkpoint keeps: the run's settings and its summary."""
     return {"policy": policy, "task": config.task, "seed": seed, "crumple": config.crumple, "perturb": perturb,
-            "image_size": [config.image_height, config.image_width], **summary.to_dict()}
+            "image_size": [config.image_height, config.image_width], "commit": commit, **summary.to_dict()}
 
 
 def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int, perturb: float = 0.0,
-                        progress: Callable[[EpisodeResult], None] | None = None) -> dict:
-    """`evaluate` a checkpoint folder (chunks executed synchronously) and keep the summary in its folder."""
+                        progress: Callable[[EpisodeResult], None] | None = None, commit: int | None = None) -> dict:
+    """`evaluate` a checkpoint folder (chunks executed synchronously, `commit` planned actions kept at each
+    replan; None: the policy's default) and keep the summary in its folder."""
     from hgdagger.policy_controller import PolicyController
     from hgdagger.rounds import save_evaluation
 
-    summary = evaluate(config, lambda: PolicyController(checkpoint), episodes, seed, perturb, progress=progress)
-    result = evaluation_record(str(checkpoint), config, seed, perturb, summary)
+    controller = PolicyController(checkpoint, commit=commit)  # a bad commit is refused before any episode
+    summary = evaluate(config, lambda: controller, episodes, seed, perturb, progress=progress)
+    result = evaluation_record(str(checkpoint), config, seed, perturb, summary, commit=controller.commit)
     save_evaluation(checkpoint, result)
     return result

@@ -3,12 +3,17 @@
 The control loop calls `step(observation)` every tick and always gets an action at once; inference runs on
 a worker thread. A new chunk is requested `replan_every` ticks into the current one. Modes:
 
-- `sync`: the control loop waits for the new chunk (the baseline that stalls);
+- `sync`: the control loop waits for the new chunk (the baseline that stalls). With `commit` > 0 the request
+  carries the next `commit` actions of the current chunk, as `rtc` does: nothing runs during inference, but
+  the new chunk continues the current plan instead of drawing a fresh one (headless evaluation and
+  collection use this: a policy without memory that redraws its plan every few ticks keeps moving the
+  moment it closes or lets go, and closes early or lets go short);
 - `naive`: the request runs in the background; when the chunk arrives d ticks later, execution jumps to
   its index d, whatever the new chunk's early actions were;
 - `rtc`: the request carries the committed prefix, the next `delay` actions of the current chunk that will
-  run during inference; the policy returns them unchanged as its first actions, so switching at index d
-  continues the same trajectory (no jump) while d <= delay. `delay` follows the measured latency.
+  run during inference (at least `commit`); the policy returns them unchanged as its first actions, so
+  switching at index d continues the same trajectory (no jump) while d <= delay. `delay` follows the
+  measured latency.
 
 Every chunk is checked on arrival: a NaN or infinite action rejects the whole chunk (execution continues on
 the old one, or holds the last action), out-of-range actions are clamped to the joint limits; both are
@@ -47,12 +52,14 @@ class ExecutorStats:
 
 class ChunkExecutor:
     def __init__(self, infer: Infer, mode: str, horizon: int, low: np.ndarray, high: np.ndarray,
-                 replan_every: int = 10, initial_delay: int = 10, hz: float = 50.0) -> None:
+                 replan_every: int = 10, initial_delay: int = 10, hz: float = 50.0, commit: int = 0) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown executor mode {mode!r}; valid: {', '.join(MODES)}")
+        if not 0 <= commit < horizon:
+            raise ValueError(f"commit {commit} must be in [0, horizon {horizon}).")
         self.infer, self.mode, self.horizon = infer, mode, horizon
         self.low, self.high = np.asarray(low, float), np.asarray(high, float)
-        self.replan_every, self.delay, self.hz = replan_every, initial_delay, hz
+        self.replan_every, self.delay, self.hz, self.commit = replan_every, initial_delay, hz, commit
         self.stats = ExecutorStats()
         self._lock = threading.Lock()
         self._chunk: np.ndarray | None = None
@@ -87,15 +94,20 @@ class ChunkExecutor:
         self.stats.reasons.append(reason)
         log.log(level, "executor: %s", reason)
 
+    def _prefix_size(self) -> int:
+        """How many actions of the current chunk a request commits."""
+        return {"rtc": max(self.delay, self.commit), "sync": self.commit}.get(self.mode, 0)
+
     def _request(self, obs) -> None:
         if callable(obs):  # rendered only now, on the control thread, when a chunk is really requested
             obs = obs()
         committed = None
-        if self.mode == "rtc" and self._chunk is not None:
+        size = self._prefix_size()
+        if size and self._chunk is not None:
             start = self._index
-            committed = self._chunk[start: start + self.delay]
-            if len(committed) < self.delay:  # the current chunk ends within the delay: hold its last action
-                committed = np.concatenate([committed, np.repeat(self._chunk[-1:], self.delay - len(committed), 0)])
+            committed = self._chunk[start: start + size]
+            if len(committed) < size:  # the current chunk ends within the prefix: hold its last action
+                committed = np.concatenate([committed, np.repeat(self._chunk[-1:], size - len(committed), 0)])
         generation, tick = self._generation, self._tick
         self._pending = (generation, tick)
 
@@ -124,8 +136,8 @@ class ChunkExecutor:
                 waited = self._tick - ready[2]
                 self.stats.delays.append(waited)
                 self.stats.chunks += 1
-                if self.mode == "rtc" and waited > self.delay:
-                    self._note(f"inference took {waited} ticks, more than the committed {self.delay}")
+                if self.mode == "rtc" and waited > self._prefix_size():
+                    self._note(f"inference took {waited} ticks, more than the committed {self._prefix_size()}")
                 # Next time, commit as many actions as the slowest recent request needed, plus a margin.
                 self.delay = min(self.horizon - 1, max(self.stats.delays[-20:]) + DELAY_MARGIN)
                 start = min(waited, len(chunk) - 1) if self._chunk is not None else 0

@@ -22,6 +22,7 @@ from hgdagger.collect import collect
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
+from hgdagger.policy_controller import default_commit
 from hgdagger.report import round_report, write_report
 from hgdagger.rounds import CONTINUE_LR, aggregate, finished, interrupted, load_evaluation, round_checkpoint
 from hgdagger.scene import SceneConfig
@@ -60,7 +61,7 @@ class ExperimentConfig:
 def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say) -> dict:
     """The checkpoint's evaluation on the held-out seeds; run only if it holds none yet (a resumed run)."""
     ev = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
-                         image_size=[scene.image_height, scene.image_width])
+                         image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint))
     if ev is None:
         say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
         ev = evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)

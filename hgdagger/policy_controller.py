@@ -1,8 +1,12 @@
 """A trained checkpoint as a controller: action chunks from the cameras, run through the ChunkExecutor.
 
-Headless evaluation is not real time, so it runs in the executor's `sync` mode: a fresh chunk every
-`replan_every` (5) ticks from the current observation, rendered only when a chunk is requested. The live
-session runs the same controller in `rtc` mode (inference on its own thread, committed prefix). Joint
+Headless evaluation is not real time, so it runs in the executor's `sync` mode: a new chunk every
+`replan_every` (5) ticks from the current observation, rendered only when a chunk is requested, whose first
+`commit` actions are the ones the current chunk had planned (by default the policy's longest trained RTC
+delay, 20 ticks). Each action is then drawn once and kept, rather than redrawn every few ticks: a policy
+without memory that redraws its plan at every replan closes its grippers too early and lets go too short
+(docs/policy.md measures it). The live session runs the same controller in `rtc` mode (inference on its
+own thread, the committed prefix covering at least the measured latency). Joint
 targets move at most `joint_speed` rad/s (as the expert's IK does): a chunk may start far from the current
 pose, and a jump of a radian in one tick would slam the arm (and blow up the simulation).
 """
@@ -22,7 +26,12 @@ from hgdagger.executor import ChunkExecutor
 from hgdagger.scene.observation import JOINT_INDEX, Observation
 from hgdagger.scene.sim import FoldingScene
 from policy import sample_actions
-from policy.checkpoint import load_checkpoint
+from policy.checkpoint import load_checkpoint, read_config
+
+
+def default_commit(checkpoint: Path) -> int:
+    """How many planned actions a replan keeps unless told: the longest RTC delay the policy was trained on."""
+    return read_config(Path(checkpoint)).rtc_max_delay
 
 
 def limit_rate(target: np.ndarray, last: np.ndarray, max_step: float) -> np.ndarray:
@@ -34,13 +43,18 @@ def limit_rate(target: np.ndarray, last: np.ndarray, max_step: float) -> np.ndar
 
 
 class PolicyController:
-    def __init__(self, checkpoint: Path, mode: str = "sync", replan_every: int = 5, joint_speed: float = 3.0) -> None:
+    def __init__(self, checkpoint: Path, mode: str = "sync", replan_every: int = 5, joint_speed: float = 3.0,
+                 commit: int | None = None) -> None:
         checkpoint = Path(checkpoint)
         if not (checkpoint / "model.safetensors").exists():
             raise UsageError(f"no checkpoint at {checkpoint} (model.safetensors is missing); train one with "
                              "`hgdagger train` or `hgdagger aggregate`.")
         self.checkpoint = checkpoint
         self.policy = load_checkpoint(checkpoint)
+        horizon = self.policy.cfg.horizon
+        self.commit = self.policy.cfg.rtc_max_delay if commit is None else commit
+        if not 0 <= self.commit < horizon:
+            raise UsageError(f"commit {self.commit} must be in 0..{horizon - 1} (the policy's horizon is {horizon}).")
         self.mode, self.replan_every, self.joint_speed = mode, replan_every, joint_speed
         self.executor: ChunkExecutor | None = None
         self.last: np.ndarray | None = None
@@ -69,7 +83,8 @@ class PolicyController:
         if self.executor is None:
             low, high = scene.action_limits()
             self.executor = ChunkExecutor(self._infer, self.mode, self.policy.cfg.horizon, low, high,
-                                          replan_every=self.replan_every, hz=scene.config.control_hz)
+                                          replan_every=self.replan_every, hz=scene.config.control_hz,
+                                          commit=self.commit)
         self.executor.reset()
         self.last = scene.command.copy()
         if scene.steps == 0 or scene.seed != self._seeded_for:

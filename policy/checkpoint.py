@@ -33,8 +33,12 @@ def save_checkpoint(policy: VLAPolicy, path: Path, lineage: dict | None = None,
         (path / "lineage.json").write_text(json.dumps(lineage, indent=2))
 
 
+def read_config(path: Path) -> PolicyConfig:
+    """The policy config a checkpoint folder was saved with (no weights loaded)."""
+    return config_from_json(json.loads((path / "config.json").read_text())["policy"])
+
+
 def load_checkpoint(path: Path, device: str = "cpu") -> VLAPolicy:
-    meta = json.loads((path / "config.json").read_text())
-    policy = VLAPolicy(config_from_json(meta["policy"]))
+    policy = VLAPolicy(read_config(path))
     policy.load_state_dict(load_file(str(path / "model.safetensors"), device=device))
     return policy.to(device).eval()

@@ -102,3 +102,26 @@ def test_reset_drops_a_chunk_in_flight():
     time.sleep(0.05)
     actions = [a for a in run(ex, 10) if a is not None]
     assert actions and all(np.all(a == -0.2) for a in actions)
+
+
+def test_sync_commit_runs_every_action_as_it_was_first_planned():
+    counter, seen = iter(range(1000)), []
+
+    def infer(obs, committed):
+        seen.append(committed)
+        chunk = np.full((H, A), float(next(counter)))  # chunk k plans the value k everywhere
+        if committed is not None:
+            chunk[: len(committed)] = committed
+        return chunk
+
+    ex = ChunkExecutor(infer, "sync", H, LOW * 100, HIGH * 100, replan_every=4, commit=6)
+    actions = [float(ex.step(k)[0]) for k in range(40)]
+    assert seen[0] is None and all(c.shape == (6, A) for c in seen[1:])
+    assert max(ex.stats.switch_jumps) == 0.0
+    # Chunk k is requested at tick 4k; its own plan starts after the 6 committed actions, at tick 4k + 6.
+    assert [actions.index(float(k)) for k in range(1, 8)] == [4 * k + 6 for k in range(1, 8)]
+
+    redraw = ChunkExecutor(infer, "sync", H, LOW * 100, HIGH * 100, replan_every=4)
+    seen.clear()
+    [redraw.step(k) for k in range(12)]
+    assert seen == [None, None, None]
