@@ -2,12 +2,12 @@
 
 demos (round 0) -> aggregate 0 (behaviour cloning) -> eval -> for each round r = 1..R: collect with the
 round r-1 policy -> aggregate r -> eval -> report. The baseline gets the same expert-labelled frames as
-extra demonstrations instead (its own dataset `<name>-bc`: the same demonstration seeds, then more expert
-episodes until it holds as many frames as round 0 plus every intervention round). Like the DAgger chain it
-starts from round 0's checkpoint and trains as many steps as the chain's later rounds together, so the two
-differ only in where the extra expert labels come from (more demonstrations, or takeovers of the policy's
-own rollouts). Steps already done (a round that exists, a checkpoint that
-exists) are kept, so an interrupted experiment continues where it stopped.
+extra demonstrations instead (its own dataset `<name>-bc`: a copy of the chain's demonstrations, checked
+against their sealed hash, then more expert episodes until it holds as many frames as round 0 plus every
+intervention round). Like the DAgger chain it starts from round 0's checkpoint and trains as many steps as
+the chain's later rounds together, so the two differ only in where the extra expert labels come from (more
+demonstrations, or takeovers of the policy's own rollouts). Steps already done (a round that exists, a
+checkpoint that exists) are kept, so an interrupted experiment continues where it stopped.
 """
 
 from __future__ import annotations
@@ -72,8 +72,9 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
     bc = cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
-        say(f"baseline: the same {cfg.demo_episodes} demonstrations into {bc}")
-        record_demos(bc, scene, cfg.demo_episodes, cfg.seed)
+        say(f"baseline: the chain's demonstrations copied into {bc}")
+        chain = Dataset.open(cfg.dataset)
+        Dataset.open_or_create(bc, chain.schema).copy_round(chain, 0)
     seed = cfg.seed + Dataset.open(bc).info(0).episodes
     while Dataset.open(bc).info(0).frames < frames:
         record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)

@@ -63,6 +63,8 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 2 * 2
     bc_lineage = json.loads((cwd / "checkpoints" / "exp-bc" / "round_000" / "lineage.json").read_text())
     assert bc_lineage["parent"].endswith("exp/round_000")  # the same start as the DAgger chain
+    bc_round0 = json.loads((cwd / "exp-bc" / "manifest.json").read_text())["rounds"]["0"]
+    assert bc_round0["copied_from"] == "exp" and bc_round0["episodes"] > manifest["rounds"]["0"]["episodes"]
     report = hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd)
     assert report.returncode == 0 and json.loads(report.stdout)["rounds"] == rows
     # In an 80-column terminal the table's titles wrap, but every figure is printed whole.

@@ -193,3 +193,28 @@ def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
     assert not eps["complete"].all()  # some kills cut an episode short: their rows were added on reopen
     print(f"{kills} kills: {r.frames} frames, {r.commit.segments} segments, {len(eps['seed'])} episodes "
           f"({int((~eps['complete']).sum())} cut short) all verified")
+
+
+def test_a_sealed_round_copies_into_a_new_dataset_checked_and_open_for_more(ds, tmp_path):
+    record(ds, 0, [[1, 1, 1], [1, 1]])
+    with pytest.raises(UsageError, match="still open"):
+        Dataset.create(tmp_path / "early", SCHEMA).copy_round(ds, 0)
+    digest = ds.seal(0)
+    copy = Dataset.create(tmp_path / "copy", ds.schema)
+    copy.copy_round(ds, 0)
+    assert copy.info(0).status == "open" and copy.content_hash(0) == digest
+    record(copy, 0, [[1, 1, 1, 1]])
+    r = Dataset.open(copy.path).reader(0)
+    assert r.frames == 9 and r.commit.episodes == 3
+    assert r.read("action")[:5, 0].tolist() == ds.reader(0).read("action")[:, 0].tolist()
+    assert ds.content_hash(0) == digest and verify(Dataset.open(copy.path))["ok"]  # the source is untouched
+    with pytest.raises(UsageError, match="already exists"):
+        copy.copy_round(ds, 0)
+    # A source changed after sealing is refused and leaves nothing behind.
+    chunk = next(p for p in sorted((ds.round_path(0) / "data/action").rglob("*"))
+                 if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(b"not a blosc frame" * 10)
+    target = Dataset.create(tmp_path / "second", ds.schema)
+    with pytest.raises(UsageError, match="no longer matches its recorded hash"):
+        target.copy_round(ds, 0)
+    assert Dataset.open(target.path).rounds() == [] and list((target.path / "rounds").iterdir()) == []

@@ -14,6 +14,7 @@ a sealed round refuses writes and `verify` recomputes the hash. The schema is ch
 from __future__ import annotations
 
 import hashlib
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,22 @@ HASH_BLOCK = 256  # frames per read while hashing
 
 def round_name(n: int) -> str:
     return f"round_{n:03d}"
+
+
+def _content_hash(r: RoundReader) -> str:
+    """sha256 of a round's committed content (decompressed arrays in a fixed order, with their shapes)."""
+    h = hashlib.sha256()
+    for name in sorted(r.data):
+        h.update(name.encode())
+        for start in range(0, r.frames, HASH_BLOCK):
+            block = r.read(name, start, start + HASH_BLOCK)
+            h.update(np.ascontiguousarray(block).tobytes())
+    h.update(r.segment_ends().tobytes())
+    h.update(r.segments().tobytes())
+    for name, values in r.episodes().items():
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(values).tobytes())
+    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -129,20 +146,7 @@ class Dataset:
                          entry.get("hash"))
 
     def content_hash(self, n: int) -> str:
-        """sha256 of round n's committed content (decompressed arrays in a fixed order, with their shapes)."""
-        r = self.reader(n)
-        h = hashlib.sha256()
-        for name in sorted(r.data):
-            h.update(name.encode())
-            for start in range(0, r.frames, HASH_BLOCK):
-                block = r.read(name, start, start + HASH_BLOCK)
-                h.update(np.ascontiguousarray(block).tobytes())
-        h.update(r.segment_ends().tobytes())
-        h.update(r.segments().tobytes())
-        for name, values in r.episodes().items():
-            h.update(name.encode())
-            h.update(np.ascontiguousarray(values).tobytes())
-        return h.hexdigest()
+        return _content_hash(self.reader(n))
 
     def seal(self, n: int) -> str:
         """Seal round n (idempotent): record its hash and counts; afterwards it refuses writes."""
@@ -159,6 +163,39 @@ class Dataset:
         finally:
             writer.close()
         return digest
+
+    def copy_round(self, source: Dataset, n: int) -> None:
+        """Copy `source`'s sealed round n in as this dataset's round n, open to take more data.
+
+        The copy is checked against the source's recorded hash, so neither a corrupt source nor a bad copy
+        carries over; a copy cut short leaves only a staging folder that the next try replaces.
+        """
+        entry = source._entry(n)
+        if entry["status"] != "sealed":
+            raise UsageError(f"round {n} of {source.path} is still open; seal it before copying it.")
+        if str(n) in self.manifest["rounds"]:
+            raise UsageError(f"round {n} already exists in {self.path}; copy into a new dataset.")
+        source.schema.check_compatible(self.schema, source.path)
+        if source.schema.tasks != self.schema.tasks[:len(source.schema.tasks)]:
+            raise UsageError(f"{self.path} numbers its tasks differently from {source.path}; copy into a new "
+                             "dataset.")
+        if self.round_path(n).exists():
+            raise UsageError(f"{self.round_path(n)} exists but the manifest does not list it; move it away first.")
+        staging = self.round_path(n).with_name(f"{round_name(n)}.copying")
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.copytree(source.round_path(n), staging, ignore=shutil.ignore_patterns(".lock"))
+        try:
+            intact = _content_hash(RoundReader(staging, self.schema)) == entry["hash"]
+        except Exception:  # noqa: BLE001 - a chunk that no longer decodes
+            intact = False
+        if not intact:
+            shutil.rmtree(staging)
+            raise UsageError(f"round {n} of {source.path} no longer matches its recorded hash; run `hgdagger "
+                             f"dataset verify {source.path}`.")
+        staging.rename(self.round_path(n))
+        self.manifest["rounds"][str(n)] = {"status": "open", "policy": entry.get("policy", ""),
+                                           "created": time.time(), "copied_from": str(source.path)}
+        write_json(self.path / "manifest.json", self.manifest)
 
     def episode_table(self, n: int) -> dict[str, np.ndarray]:
         return self.reader(n).episodes()
