@@ -89,13 +89,13 @@ def test_operator_ui_end_to_end(app, tmp_path):
         client = next(iter(app.server.get_clients().values()))
         wait_for(lambda: app.controls[client.client_id].gizmos, what="the operator's gizmos")
 
-        # Three camera images, each updating.
+        # Three camera images, each updating (how fast is `bench session`'s question, not this test's).
         for name in ("top", "left_wrist", "right_wrist"):
             assert page.get_by_text(name, exact=True).is_visible()
         feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => e.src)"
         seen = [set() for _ in range(3)]
-        end = time.time() + 3
-        while time.time() < end:
+        end = time.time() + 30
+        while time.time() < end and min(map(len, seen)) < 10:
             for s, src in zip(seen, page.eval_on_selector_all("img", feeds), strict=True):
                 s.add(src)
             time.sleep(0.02)
