@@ -42,7 +42,7 @@ class ExperimentConfig:
     batch_size: int = 8
     draws: int = 1  # flow noise draws per sample (policy.train.TrainConfig.draws)
     eval_episodes: int = 20
-    eval_seed: int = 5000  # held out: demonstrations use seeds from `seed`, collection from 1000 + 1000 r
+    eval_seed: int = 5000  # held out: demonstrations use seeds from `seed`, round r collects from 10,000 r
     seed: int = 0
     intervention_weight: float = 1.0
     baseline: bool = True
@@ -56,6 +56,37 @@ class ExperimentConfig:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
         if self.intervention_weight <= 0 or min(self.seed, self.eval_seed) < 0:
             raise UsageError("experiment: the intervention weight must be positive and seeds non-negative.")
+        held = self.held_out()
+        planned = {"the demonstrations": range(self.seed, self.seed + self.demo_episodes)}
+        planned |= {f"round {r}'s collection": range(collection_seed(r), collection_seed(r) + self.episodes_per_round)
+                    for r in range(1, self.rounds + 1)}
+        for what, seeds in planned.items():
+            if max(seeds.start, held.start) < min(seeds.stop, held.stop):
+                raise UsageError(f"experiment: the held-out seeds {held.start}-{held.stop - 1} overlap {what} "
+                                 f"({seeds.start}-{seeds.stop - 1}); choose an --eval-seed outside them.")
+
+    def held_out(self) -> range:
+        return range(self.eval_seed, self.eval_seed + self.eval_episodes)
+
+
+def collection_seed(r: int) -> int:
+    """The first seed of round r's collection: rounds lie 10,000 seeds apart, clear of held-out 5000-9999."""
+    return 10_000 * r
+
+
+def _check_held_out(cfg: ExperimentConfig) -> None:
+    """Refuse held-out seeds that an episode already recorded in the chain or its baseline was run with."""
+    held = set(cfg.held_out())
+    for path in (cfg.dataset, cfg.dataset.with_name(f"{cfg.dataset.name}-bc")):
+        if not (path / "dataset.json").exists():
+            continue
+        ds = Dataset.open(path)
+        for r in ds.rounds():
+            used = sorted(held.intersection(ds.episode_table(r)["seed"].tolist()))
+            if used:
+                raise UsageError(f"experiment: round {r} of {path} holds episodes of the held-out seeds "
+                                 f"(seed {used[0]}, {len(used)} in all); choose an --eval-seed outside the "
+                                 "seeds it was recorded with.")
 
 
 def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say) -> dict:
@@ -75,8 +106,9 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         say(f"baseline: the chain's demonstrations copied into {bc}")
         chain = Dataset.open(cfg.dataset)
         Dataset.open_or_create(bc, chain.schema).copy_round(chain, 0)
-    seed = cfg.seed + Dataset.open(bc).info(0).episodes
+    seed, held = cfg.seed + Dataset.open(bc).info(0).episodes, cfg.held_out()
     while Dataset.open(bc).info(0).frames < frames:
+        seed = held.stop if seed in held else seed
         record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)
         seed += 1
     out = round_checkpoint(bc, 0)
@@ -97,6 +129,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     scene = SceneConfig(image_height=h, image_width=w)
     path, wall = cfg.dataset, {}
     start = time.perf_counter()
+    _check_held_out(cfg)
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
@@ -109,7 +142,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             done = ds.info(r).episodes if r in ds.rounds() else 0
             if done < cfg.episodes_per_round:
                 collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
-                        seed=1000 * (r + 1) + done)
+                        seed=collection_seed(r) + done)
         out = round_checkpoint(path, r)
         if not finished(out):  # aggregate resumes a run that was cut short
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn

@@ -75,6 +75,25 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
 
+    # Held out means held out: the chain's collection seeds and its baseline's episodes are never evaluated on.
+    seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
+    assert seeds == {0: [0, 1], 1: [10_000], 2: [20_000]}
+
+
+def test_an_experiment_refuses_held_out_seeds_it_trains_on_and_writes_nothing(experiment):
+    cwd, _ = experiment
+    before = sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*"))
+    common = ["experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1", "--bc-steps", "4",
+              "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64"]
+    refused(hgdagger(*common, "--dataset", "./exp", "--eval-seed", "20000", cwd=cwd),
+            "the held-out seeds 20000-20000 overlap round 2's collection")
+    # Seed 2 is outside every planned range, but the baseline recorded an extra expert episode with it.
+    bc_seeds = Dataset.open(cwd / "exp-bc").episode_table(0)["seed"].tolist()
+    assert bc_seeds[:3] == [0, 1, 2]
+    refused(hgdagger(*common, "--dataset", "./exp", "--eval-seed", "2", cwd=cwd),
+            "round 0 of exp-bc holds episodes of the held-out seeds")
+    assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*")) == before
+
 
 def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
     cwd, _ = experiment
