@@ -75,7 +75,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
 
-    # Held out means held out: the chain's collection seeds and its baseline's episodes are never evaluated on.
+    # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
     assert seeds == {0: [0, 1], 1: [10_000], 2: [20_000]}
 
