@@ -187,7 +187,8 @@ def collect(
                                                "the newest aggregated checkpoint, else noisy-expert).")] = None,
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
     task: Annotated[str, typer.Option(help="Task name.")] = "towel",
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 1000,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seed of the first episode (default: round n's seeds "
+                                             "start at 10,000 n and go on after the episodes it holds).")] = None,
     executor: Annotated[str, typer.Option(help="Chunk execution: sync (reproducible) or rtc (threaded).")] = "sync",
     image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
                                                    "else 240x320).")] = None,

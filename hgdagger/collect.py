@@ -20,11 +20,21 @@ from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
 
 
-def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int, seed: int,
-            gating: GatingConfig | None = None, mode: str = "sync",
+def collection_seed(round_number: int) -> int:
+    """The first seed of a round's collection: rounds lie 10,000 seeds apart, clear of the demonstrations (from 0)
+    and of the held-out evaluation seeds (5000-9999)."""
+    return 10_000 * round_number
+
+
+def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int,
+            seed: int | None = None, gating: GatingConfig | None = None, mode: str = "sync",
             progress: Callable[[dict], None] | None = None) -> dict:
-    """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`."""
+    """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`;
+    by default the round's seeds go on after those of the episodes it already holds."""
     dataset = Dataset.open_or_create(path, schema_for(config))
+    if seed is None:
+        held = dataset.info(round_number).episodes if round_number in dataset.rounds() else 0
+        seed = collection_seed(round_number) + held
     controller = load_policy(policy, config, mode)
     operator = ScriptedOperator(gating, scene_config=config)
     scene = FoldingScene(config)

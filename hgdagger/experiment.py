@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from hgdagger.collect import collect
+from hgdagger.collect import collect, collection_seed
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
@@ -67,11 +67,6 @@ class ExperimentConfig:
 
     def held_out(self) -> range:
         return range(self.eval_seed, self.eval_seed + self.eval_episodes)
-
-
-def collection_seed(r: int) -> int:
-    """The first seed of round r's collection: rounds lie 10,000 seeds apart, clear of held-out 5000-9999."""
-    return 10_000 * r
 
 
 def _check_held_out(cfg: ExperimentConfig) -> None:
@@ -140,9 +135,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
         if r > 0 and (r not in ds.rounds() or ds.info(r).status == "open"):
             say(f"round {r}: collecting {cfg.episodes_per_round} episodes with the round {r - 1} policy")
             done = ds.info(r).episodes if r in ds.rounds() else 0
-            if done < cfg.episodes_per_round:
-                collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
-                        seed=collection_seed(r) + done)
+            if done < cfg.episodes_per_round:  # seeds from collection_seed(r), after those already run
+                collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
         out = round_checkpoint(path, r)
         if not finished(out):  # aggregate resumes a run that was cut short
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn

@@ -130,6 +130,11 @@ def test_collect_writes_a_round_whose_episode_log_gives_the_intervention_rate(tm
     assert totals["episodes"] == 2 and sum(out["takeover_reasons"].values()) == int(table["takeovers"].sum()) > 0
     assert totals["intervention_rate"] == pytest.approx(table["human_steps"].sum() / table["steps"].sum())
     assert Dataset.open(path).info(1).frames == totals["human_steps"] > 0
+    # Without --seed, round n's seeds start at 10,000 n and go on after the episodes the round holds.
+    more = hgdagger("collect", "--policy", "noisy-expert", "--round", "1", "--episodes", "1", "--dataset", str(path),
+                    "--image-size", "48x64", "--json", cwd=tmp_path)
+    assert more.returncode == 0, more.stderr
+    assert Dataset.open(path).episode_table(1)["seed"].tolist() == [5, 6, 10_002]
     for args, needle in [(("--round", "0"), "round 0 holds the demonstrations"),
                          (("--round", "3"), "would leave a gap"),
                          (("--operator", "human"), "unknown operator"),
