@@ -69,10 +69,14 @@ class ExperimentConfig:
         return range(self.eval_seed, self.eval_seed + self.eval_episodes)
 
 
+def _baseline_dataset(cfg: ExperimentConfig) -> Path:
+    return cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
+
+
 def _check_held_out(cfg: ExperimentConfig) -> None:
     """Refuse held-out seeds that an episode already recorded in the chain or its baseline was run with."""
     held = set(cfg.held_out())
-    for path in (cfg.dataset, cfg.dataset.with_name(f"{cfg.dataset.name}-bc")):
+    for path in (cfg.dataset, _baseline_dataset(cfg)):
         if not (path / "dataset.json").exists():
             continue
         ds = Dataset.open(path)
@@ -95,7 +99,7 @@ def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say)
 
 
 def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> dict:
-    bc = cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
+    bc = _baseline_dataset(cfg)
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
         say(f"baseline: the chain's demonstrations copied into {bc}")
