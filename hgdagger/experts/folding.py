@@ -22,6 +22,7 @@ from hgdagger.errors import UsageError
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Move
+from hgdagger.scene.metrics import FoldOutcome
 from hgdagger.scene.mjcf import ARMS, CLOTH_HEIGHT
 from hgdagger.scene.sim import FoldingScene
 
@@ -89,12 +90,8 @@ class FoldingExpert:
             restores, folds = {}, {}
             for move in stage:
                 a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
-                span = max(float(np.linalg.norm(scene.reference[a, :2] - scene.reference[b, :2])), 1e-6)
-                folded = 1.0 - float(np.linalg.norm(verts[a, :2] - verts[b, :2])) / span
-                # Once a fold is under way its anchor lies under the top layer: restoring it would undo it.
-                started = scene.held(move.arm) == a or folded > cfg.started_at
                 misplaced = np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > cfg.restore_at
-                if scene.held(move.arm) == b or (misplaced and not started):
+                if scene.held(move.arm) == b or (misplaced and not self._started(scene, verts, move)):
                     restores[move.arm] = ("restore", b, scene.reference[b], scene.reference[b])
                 elif not self._laid(scene, verts, move):
                     # The carry aims at the anchor's reference place, not where it is now (chasing an anchor
@@ -105,6 +102,27 @@ class FoldingExpert:
                 jobs.update(restores or folds)
                 break
         return jobs
+
+    def _started(self, scene: FoldingScene, verts: np.ndarray, move: Move) -> bool:
+        """Whether the fold `move` is under way: its anchor then lies under the top layer, and restoring the
+        anchor would undo the fold."""
+        g = scene.task.garment
+        a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
+        span = max(float(np.linalg.norm(scene.reference[a, :2] - scene.reference[b, :2])), 1e-6)
+        folded = 1.0 - float(np.linalg.norm(verts[a, :2] - verts[b, :2])) / span
+        return scene.held(move.arm) == a or folded > self.config.started_at
+
+    def lost(self, scene: FoldingScene, outcome: FoldOutcome) -> bool:
+        """Whether the fold can no longer succeed by this expert's means: an anchor lies past the task's drift
+        limit under a fold already under way, or every corner is laid on an edge narrowed past `width_kept`."""
+        task, verts = scene.task, scene.cloth()
+        g = task.garment
+        for move in task.moves:
+            b = g.vertex(g.corner(move.onto))
+            if (np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > task.drift
+                    and self._started(scene, verts, move)):
+                return True
+        return outcome.width_ratio < task.width_kept and all(self._laid(scene, verts, m) for m in task.moves)
 
     def _laid(self, scene: FoldingScene, verts: np.ndarray, move: Move) -> bool:
         g = scene.task.garment

@@ -9,10 +9,16 @@ over when the policy is off track, for the first of these reasons:
   (the scripted expert never drags them by more than 5 mm; success allows 30 mm);
 - `cloth at the edge`: a cloth vertex is within `edge_margin` of the table's edge (about to leave it).
 
-Once in control (the expert drives from the robot's current pose, see FoldingExpert.reset), it releases
+Once in control (the expert drives from the robot's current pose, see FoldingExpert.reset), it hands back
+only at a rest point, with neither gripper holding the cloth (the policy is never handed a carry half done):
 after at least `min_control` s as soon as progress has risen by `recover_gain` since the take-over and the
-cloth is back within `drift_limit` (so a fold that went wrong near its end is finished by the operator), and
-after `max_control` s in any case.
+cloth is back within `drift_limit`, unless the fold is nearly done (progress at least `finish_at`: the
+operator finishes it), and after `max_control` s in any case.
+
+It gives up on an episode (`give_up`: the session marks it failed, as the UI's *Mark failure* does) once the
+fold has been `lost` for `lost_time` s: nothing the expert can do would still make it succeed
+(FoldingExpert.lost). Left running, such an episode would fill the rest of its time limit with frames of the
+expert idling over a spoilt fold, labels that teach nothing.
 """
 
 from __future__ import annotations
@@ -42,7 +48,9 @@ class GatingConfig:
     edge_margin: float = 0.03
     min_control: float = 1.0
     recover_gain: float = 0.1
+    finish_at: float = 0.9
     max_control: float = 8.0
+    lost_time: float = 1.0
 
     def __post_init__(self) -> None:
         bad = [f.name for f in fields(self) if getattr(self, f.name) <= 0]
@@ -50,6 +58,8 @@ class GatingConfig:
             raise UsageError(f"gating parameters must be positive: {', '.join(bad)}.")
         if self.max_control < self.min_control:
             raise UsageError("gating: max_control must be at least min_control.")
+        if self.finish_at > 1 or self.recover_gain > 1 or self.stall_gain > 1:
+            raise UsageError("gating: finish_at, recover_gain and stall_gain are shares of the fold, at most 1.")
 
 
 class ScriptedOperator:
@@ -65,6 +75,7 @@ class ScriptedOperator:
         self._best, self._best_at = 0.0, 0.0
         self._empty_since: dict[str, float | None] = dict.fromkeys(ARMS)
         self._control_since, self._progress_at_takeover = 0.0, 0.0
+        self._lost_since: float | None = None
 
     # -- the human's hands -----------------------------------------------------------------------------------
     def take_control(self, scene: FoldingScene) -> None:
@@ -80,16 +91,24 @@ class ScriptedOperator:
 
     # -- the human's judgement -------------------------------------------------------------------------------
     def decide(self, scene: FoldingScene, info: StepInfo | None, gate: bool) -> str | None:
-        """'take_over', 'release' or None for the step about to be taken; `reason` says why."""
+        """'take_over', 'release', 'give_up' or None for the step about to be taken; `reason` says why."""
         cfg, t = self.config, scene.t
         progress = info.outcome.progress if info is not None else 0.0
+        lost = info is not None and self.expert.lost(scene, info.outcome)
+        self._lost_since = (t if self._lost_since is None else self._lost_since) if lost else None
+        if lost and t - self._lost_since >= cfg.lost_time - 1e-9:
+            self.reason = "fold lost"
+            return "give_up"
         if progress >= self._best + cfg.stall_gain or gate:
             self._best, self._best_at = max(progress, self._best), t  # the clock runs while the policy drives
         if gate:
             drift = info.outcome.drift if info is not None else 0.0
-            recovered = progress >= self._progress_at_takeover + cfg.recover_gain and drift <= cfg.drift_limit
+            hands_free = all(scene.held(arm) is None for arm in ARMS)
+            recovered = (progress >= self._progress_at_takeover + cfg.recover_gain and drift <= cfg.drift_limit
+                         and progress < cfg.finish_at)
             in_control = t - self._control_since
-            if in_control >= cfg.max_control - 1e-9 or (in_control >= cfg.min_control - 1e-9 and recovered):
+            if hands_free and (in_control >= cfg.max_control - 1e-9
+                               or (in_control >= cfg.min_control - 1e-9 and recovered)):
                 self.reason = "recovered" if recovered else "time in control"
                 self._empty_since = dict.fromkeys(ARMS)
                 return "release"
