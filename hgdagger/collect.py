@@ -38,31 +38,39 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
     controller = load_policy(policy, config, mode)
     operator = ScriptedOperator(gating, scene_config=config)
     scene = FoldingScene(config)
-    reasons: Counter[str] = Counter()
-    given_up = 0
     try:
         recorder = Recorder(dataset, round_number, policy=controller.name)
         session = Session(scene, controller, operator, recorder, seed=seed, round_number=round_number)
         try:
-            while len(session.results) < episodes:
-                done = len(session.results)
-                decision = operator.decide(scene, session.last_info, session.gate)
-                if decision == "take_over":
-                    session.take_over()
-                    reasons[operator.reason] += 1
-                elif decision == "release":
-                    session.release()
-                if decision == "give_up":
-                    session.mark_failure()  # ends the episode here; the next starts
-                    given_up += 1
-                else:
-                    session.tick()
-                if progress is not None and len(session.results) > done:
-                    progress(session.results[-1])
+            reasons, given_up = drive(session, operator, episodes, progress)
         finally:
             session.close()
     finally:
         scene.close()
     summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
-            "takeover_reasons": dict(reasons), "given_up": given_up, "round_totals": summary}
+            "takeover_reasons": reasons, "given_up": given_up, "round_totals": summary}
+
+
+def drive(session: Session, operator: ScriptedOperator, episodes: int,
+          progress: Callable[[dict], None] | None = None) -> tuple[dict[str, int], int]:
+    """Run `session` until `episodes` episodes have ended, the simulated operator deciding before every step.
+    Returns how often it took over for each reason, and how many episodes it gave up."""
+    reasons: Counter[str] = Counter()
+    given_up, scene = 0, session.scene
+    while len(session.results) < episodes:
+        done = len(session.results)
+        decision = operator.decide(scene, session.last_info, session.gate)
+        if decision == "take_over":
+            session.take_over()
+            reasons[operator.reason] += 1
+        elif decision == "release":
+            session.release()
+        if decision == "give_up":
+            session.mark_failure()  # ends the episode here; the next starts
+            given_up += 1
+        else:
+            session.tick()
+        if progress is not None and len(session.results) > done:
+            progress(session.results[-1])
+    return dict(reasons), given_up
