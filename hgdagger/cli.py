@@ -504,7 +504,8 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to listen on; only 127.0.0.1 is private.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port to listen on.")] = 8080,
     task: Annotated[str, typer.Option(help="Task name.")] = "towel",
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seed of the first episode (default: round n's seeds "
+                                             "start at 10,000 n and go on after the episodes it holds).")] = None,
     image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
                                                    "else 240x320).")] = None,
     camera_fps: Annotated[float, typer.Option(help="Camera feed rate in the browser.")] = 25.0,

@@ -15,15 +15,10 @@ from hgdagger.demos import schema_for
 from hgdagger.operators import GatingConfig, ScriptedOperator
 from hgdagger.policy_controller import load_policy
 from hgdagger.report import intervention_summary
+from hgdagger.rounds import next_seed
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
-
-
-def collection_seed(round_number: int) -> int:
-    """The first seed of a round's collection: rounds lie 10,000 seeds apart, clear of the demonstrations (from 0)
-    and of the held-out evaluation seeds (5000-9999)."""
-    return 10_000 * round_number
 
 
 def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int,
@@ -31,10 +26,8 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
             progress: Callable[[dict], None] | None = None) -> dict:
     """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`;
     by default the round's seeds go on after those of the episodes it already holds."""
+    seed = next_seed(path, round_number) if seed is None else seed
     dataset = Dataset.open_or_create(path, schema_for(config))
-    if seed is None:
-        held = dataset.info(round_number).episodes if round_number in dataset.rounds() else 0
-        seed = collection_seed(round_number) + held
     controller = load_policy(policy, config, mode)
     operator = ScriptedOperator(gating, scene_config=config)
     scene = FoldingScene(config)

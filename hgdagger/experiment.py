@@ -18,13 +18,21 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from hgdagger.collect import collect, collection_seed
+from hgdagger.collect import collect
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.policy_controller import default_commit
 from hgdagger.report import round_report, write_report
-from hgdagger.rounds import CONTINUE_LR, aggregate, finished, interrupted, load_evaluation, round_checkpoint
+from hgdagger.rounds import (
+    CONTINUE_LR,
+    aggregate,
+    collection_seed,
+    finished,
+    interrupted,
+    load_evaluation,
+    round_checkpoint,
+)
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import write_json

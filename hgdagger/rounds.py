@@ -1,4 +1,4 @@
-"""Where rounds and their checkpoints live: the round to collect into, and the newest trained policy.
+"""Where rounds and their checkpoints live: the round to collect into and its seeds, and the newest trained policy.
 
 Checkpoints of dataset D are `checkpoints/<D's folder name>/round_NNN/` (relative to the working
 directory), one per aggregated round.
@@ -48,6 +48,21 @@ def collection_round(dataset: Dataset) -> int:
     if rounds and rounds[-1] >= 1 and dataset.info(rounds[-1]).status == "open":
         return rounds[-1]
     return max([0, *rounds]) + 1
+
+
+def collection_seed(round_number: int) -> int:
+    """The first seed of a round's collection: rounds lie 10,000 seeds apart, clear of the demonstrations (from 0)
+    and of the held-out evaluation seeds (5000-9999)."""
+    return 10_000 * round_number
+
+
+def next_seed(path: Path, round_number: int) -> int:
+    """The seed of round n's next episode: from collection_seed(n), after those of the episodes it holds."""
+    held = 0
+    if (path / "dataset.json").exists():
+        dataset = Dataset.open(path)
+        held = dataset.info(round_number).episodes if round_number in dataset.rounds() else 0
+    return collection_seed(round_number) + held
 
 
 EVALUATIONS = "evaluations.json"

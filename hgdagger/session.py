@@ -145,14 +145,15 @@ class Session:
             self.start_episode()
         return closed
 
-    def switch(self, policy: Policy, recorder: Recorder | None, round_number: int | None) -> None:
+    def switch(self, policy: Policy, recorder: Recorder | None, round_number: int | None,
+               seed: int | None = None) -> None:
         """Go on with `policy`, recording into `round_number` (e.g. after the round was closed and trained on),
-        from a fresh episode."""
+        from a fresh episode (with `seed`, else the next)."""
         if self.recorder is not None:
             self._stop_recording("policy switched")
         self.policy, self.recorder, self.round = policy, recorder, round_number
         self._round = self._round_totals()
-        self.start_episode()
+        self.start_episode(seed)
 
     # -- the loop ------------------------------------------------------------------------------------------
     def tick(self, render: bool = False) -> StepInfo:

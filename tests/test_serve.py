@@ -7,6 +7,8 @@ import sys
 import time
 import urllib.request
 
+from hgdagger.store import Dataset
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -46,3 +48,5 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
             raise AssertionError(f"serve did not stop on Ctrl+C:\n{out[-8000:]}") from None
     assert "committed" in out, out
     assert (tmp_path / "datasets" / "towel" / "rounds" / "round_001").is_dir()
+    # Without --seed the round's episodes start at 10,000 n, clear of the demonstrations' and held-out seeds.
+    assert Dataset.open(tmp_path / "datasets" / "towel").episode_table(1)["seed"].tolist()[:1] == [10_000]

@@ -21,7 +21,7 @@ from hgdagger.demos import schema_for
 from hgdagger.errors import UsageError
 from hgdagger.operators import TeleopOperator
 from hgdagger.policy_controller import load_policy
-from hgdagger.rounds import round_checkpoint
+from hgdagger.rounds import next_seed, round_checkpoint
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
@@ -41,7 +41,7 @@ class ServeConfig:
     scene: SceneConfig
     host: str = "127.0.0.1"
     port: int = 8080
-    seed: int = 0
+    seed: int | None = None  # of the first episode; None: the round's next (hgdagger.rounds.next_seed)
     camera_fps: float = 25.0
     scene_fps: float = 10.0  # the 3D mirror; without a GPU each of its frames costs the browser most
     executor: str = "rtc"
@@ -75,8 +75,8 @@ class OperatorApp:
         self.scene = FoldingScene(config.scene)
         self.operator = TeleopOperator(config.scene)
         recorder = Recorder(dataset, config.round, policy=policy.name)
-        self.session = Session(self.scene, policy, self.operator, recorder, seed=config.seed,
-                               round_number=config.round)
+        seed = next_seed(config.dataset, config.round) if config.seed is None else config.seed
+        self.session = Session(self.scene, policy, self.operator, recorder, seed=seed, round_number=config.round)
         self.where = f"`{config.dataset}` round {config.round}"
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.roles = OperatorRole()
@@ -158,7 +158,8 @@ class OperatorApp:
         round_number = collection_round(dataset)
 
         def switch(session: Session) -> None:
-            session.switch(policy, Recorder(dataset, round_number, policy=policy.name), round_number)
+            session.switch(policy, Recorder(dataset, round_number, policy=policy.name), round_number,
+                           seed=next_seed(cfg.dataset, round_number))
             self.where = f"`{cfg.dataset}` round {round_number}"
             for controls in self.controls.values():
                 controls.where = self.where
