@@ -82,6 +82,10 @@ def eval_(
         else:  # a checkpoint's figures are also kept in its folder
             result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance,
                                          commit=commit)
+    if result.get("seeds_in_training"):
+        print(f"hgdagger: warning: {result['seeds_in_training']} of these {episodes} seeds are those of episodes "
+              f"{policy} trained on (its lineage.json names the rounds); for held-out figures pick a --seed "
+              "outside them (demonstrations from 0, round n from 10,000 n).", file=sys.stderr)
 
     def render(r: dict) -> None:
         print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "

@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -123,12 +124,14 @@ def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: floa
 def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int, perturb: float = 0.0,
                         progress: Callable[[EpisodeResult], None] | None = None, commit: int | None = None) -> dict:
     """`evaluate` a checkpoint folder (chunks executed synchronously, `commit` planned actions kept at each
-    replan; None: the policy's default) and keep the summary in its folder."""
+    replan; None: the policy's default) and keep the summary in its folder. `seeds_in_training` counts the
+    episodes whose seed the checkpoint trained on (not held out)."""
     from hgdagger.policy_controller import PolicyController
-    from hgdagger.rounds import save_evaluation
+    from hgdagger.rounds import save_evaluation, training_seeds
 
     controller = PolicyController(checkpoint, commit=commit)  # a bad commit is refused before any episode
     summary = evaluate(config, lambda: controller, episodes, seed, perturb, progress=progress)
     result = evaluation_record(str(checkpoint), config, seed, perturb, summary, commit=controller.commit)
+    result["seeds_in_training"] = len(training_seeds(Path(checkpoint)) & set(range(seed, seed + episodes)))
     save_evaluation(checkpoint, result)
     return result

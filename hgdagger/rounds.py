@@ -65,6 +65,22 @@ def next_seed(path: Path, round_number: int) -> int:
     return collection_seed(round_number) + held
 
 
+def training_seeds(checkpoint: Path) -> set[int]:
+    """The seeds of the episodes `checkpoint` and its parents trained on: those of the rounds their lineage
+    names, where the dataset (its path as the lineage gives it) still holds them with the same hash."""
+    seeds: set[int] = set()
+    while checkpoint is not None and (checkpoint / "lineage.json").exists():
+        lineage = read_json(checkpoint / "lineage.json", "checkpoint lineage")
+        path = Path(lineage.get("dataset", ""))
+        if (path / "dataset.json").exists():
+            ds = Dataset.open(path)
+            for n, digest in lineage.get("rounds", {}).items():
+                if int(n) in ds.rounds() and ds.info(int(n)).hash == digest:
+                    seeds.update(ds.episode_table(int(n))["seed"].tolist())
+        checkpoint = Path(lineage["parent"]) if lineage.get("parent") else None
+    return seeds
+
+
 EVALUATIONS = "evaluations.json"
 
 

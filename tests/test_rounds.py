@@ -143,3 +143,16 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
     done = json.loads(lineage.read_text())
     assert done["steps"] == 200 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
+
+
+def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment):
+    cwd, result = experiment
+    # The experiment's own evaluations ran on held-out seeds.
+    kept = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "evaluations.json").read_text())
+    assert [e["seeds_in_training"] for e in kept] == [0]
+    # Round 1 collected seed 10,000; round 2's checkpoint trained on it (and its parents on round 0's 0 and 1).
+    r = hgdagger("eval", "--policy", "checkpoints/exp/round_002", "--episodes", "1", "--seed", "10000",
+                 "--image-size", "48x64", "--json", cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["seeds_in_training"] == 1
+    assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr
