@@ -40,6 +40,9 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
         "takeovers_per_episode": float(takeovers[gated].mean()) if gated.any() else None,
         "episodes_with_takeover": float((takeovers[gated] > 0).mean()) if gated.any() else None,
         "mean_time_to_first_takeover_s": float(first[taken].mean() / fps) if taken.any() else None,
+        # of the episodes the operator stepped into, the share that folded in the end: its rescues
+        "rescued": float(np.mean(np.asarray(table["success"])[gated & (takeovers > 0)]))
+        if (gated & (takeovers > 0)).any() else None,
         "success_rate": float(np.mean(table["success"])) if n else None,
     }
 
@@ -113,7 +116,7 @@ def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
 
 COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", "frames", "{}"),
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
-           ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"),
+           ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"), ("rescued", "rescued", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
            ("autonomous_success", "autonomous success", "{:.0%}"), ("autonomous_progress", "fold progress", "{:.2f}"),
            ("completion_time_s", "completion (s)", "{:.1f}"),

@@ -49,6 +49,8 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     for row in rows[1:]:
         assert 0 < row["intervention_rate"] < 1 and row["demonstrations"] == 0
         assert row["takeovers_per_episode"] >= 1 and row["episodes_with_takeover"] > 0
+        table = Dataset.open(cwd / "exp").episode_table(row["round"])  # rescued: takeover episodes that folded
+        assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 20.0 or row["autonomous_success"] > 0  # failures count as the limit
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
