@@ -2,7 +2,6 @@
 gives up an episode whose fold can no longer succeed."""
 
 import numpy as np
-import pytest
 
 from hgdagger.collect import drive
 from hgdagger.experts import FoldingExpert
@@ -13,14 +12,7 @@ from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.mjcf import ARMS
 from hgdagger.session import Session
 
-CONFIG = SceneConfig(image_height=48, image_width=64)
-
-
-@pytest.fixture(scope="module")
-def scene():
-    s = FoldingScene(CONFIG)
-    yield s
-    s.close()
+CONFIG = SceneConfig()  # that of conftest's `scene`
 
 
 class Overshoot:
