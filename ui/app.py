@@ -156,10 +156,10 @@ class OperatorApp:
         dataset = Dataset.open(cfg.dataset)
         policy = load_policy(spec, cfg.scene, mode=cfg.executor)
         round_number = collection_round(dataset)
+        seed = next_seed(cfg.dataset, round_number)  # read here, on the training thread, not in the control loop
 
         def switch(session: Session) -> None:
-            session.switch(policy, Recorder(dataset, round_number, policy=policy.name), round_number,
-                           seed=next_seed(cfg.dataset, round_number))
+            session.switch(policy, Recorder(dataset, round_number, policy=policy.name), round_number, seed=seed)
             self.where = f"`{cfg.dataset}` round {round_number}"
             for controls in self.controls.values():
                 controls.where = self.where
