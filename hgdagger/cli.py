@@ -379,12 +379,14 @@ def report(
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-round figures as JSON.")] = False,
 ) -> None:
     """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
-    from hgdagger.report import COLUMNS, cell, round_report, write_report
+    from hgdagger.report import COLUMNS, baseline_report, cell, round_report, table_rows, write_report
 
     path = dataset_path(dataset)
     rows = round_report(path)
-    files = write_report(path, rows, out or Path("reports") / path.name)
-    result = {"dataset": str(path), "rounds": rows, "files": {k: str(v) for k, v in files.items()}}
+    baseline = baseline_report(path, rows)
+    files = write_report(path, rows, out or Path("reports") / path.name, baseline)
+    result = {"dataset": str(path), "rounds": rows, "bc_baseline": baseline,
+              "files": {k: str(v) for k, v in files.items()}}
 
     def render(r: dict) -> None:
         from rich import box
@@ -393,7 +395,7 @@ def report(
 
         # Figures are never cut short: each column is at least as wide as its widest value, and as its
         # longest title word where the terminal has the room; titles wrap instead.
-        cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in r["rounds"]]
+        cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in table_rows(r["rounds"], r["bc_baseline"])]
         values = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]
         words = [max(v, *(len(w) for w in title.split())) for v, (_, title, _) in zip(values, COLUMNS, strict=True)]
         console = Console()
@@ -441,7 +443,7 @@ def experiment(
             rate = "–" if row["intervention_rate"] is None else f"{row['intervention_rate']:.1%}"
             ok = "–" if row["autonomous_success"] is None else f"{row['autonomous_success']:.0%}"
             print(f"round {row['round']}: intervention rate {rate}, autonomous success {ok}")
-        if "bc_baseline" in r:
+        if r.get("bc_baseline"):
             print(f"BC baseline ({r['bc_baseline']['frames']} expert frames): "
                   f"autonomous success {r['bc_baseline']['autonomous_success']:.0%}")
         print(f"report: {r['files']['html']} ({r['wall_seconds']:.0f} s)")

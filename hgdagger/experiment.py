@@ -23,10 +23,11 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.policy_controller import default_commit
-from hgdagger.report import round_report, write_report
+from hgdagger.report import baseline_report, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
     aggregate,
+    baseline_dataset,
     collection_seed,
     finished,
     interrupted,
@@ -77,14 +78,10 @@ class ExperimentConfig:
         return range(self.eval_seed, self.eval_seed + self.eval_episodes)
 
 
-def _baseline_dataset(cfg: ExperimentConfig) -> Path:
-    return cfg.dataset.with_name(f"{cfg.dataset.name}-bc")
-
-
 def _check_held_out(cfg: ExperimentConfig) -> None:
     """Refuse held-out seeds that an episode already recorded in the chain or its baseline was run with."""
     held = set(cfg.held_out())
-    for path in (cfg.dataset, _baseline_dataset(cfg)):
+    for path in (cfg.dataset, baseline_dataset(cfg.dataset)):
         if not (path / "dataset.json").exists():
             continue
         ds = Dataset.open(path)
@@ -106,8 +103,8 @@ def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say)
     return ev
 
 
-def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> dict:
-    bc = _baseline_dataset(cfg)
+def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> None:
+    bc = baseline_dataset(cfg.dataset)
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
         say(f"baseline: the chain's demonstrations copied into {bc}")
@@ -125,10 +122,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             Dataset.open(bc).seal(0)
         train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
                         parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
-    ev = _evaluated(out, cfg, scene, say)
-    return {"dataset": str(bc), "frames": Dataset.open(bc).info(0).frames, "steps": steps, "checkpoint": str(out),
-            "autonomous_success": ev["success_rate"], "autonomous_progress": ev["mean_progress"],
-            "completion_time_s": ev["mean_completion_time"]}
+    _evaluated(out, cfg, scene, say)
 
 
 def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
@@ -165,9 +159,10 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "wall_seconds_per_round": wall}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
-        result["bc_baseline"] = _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, say)
+        _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, say)
+        result["bc_baseline"] = baseline_report(path, rows)
     out = Path("reports") / path.name
-    files = write_report(path, rows, out)
+    files = write_report(path, rows, out, result.get("bc_baseline"))
     result["files"] = {k: str(v) for k, v in files.items()}
     result["wall_seconds"] = time.perf_counter() - start
     write_json(out / "experiment.json", result)

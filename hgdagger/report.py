@@ -2,7 +2,8 @@
 
 Round n's intervention metrics come from its episode table (episodes collected with the round n-1
 checkpoint); its autonomous figures from `hgdagger eval` of the round-n checkpoint (trained on rounds
-0..n). Round 0 holds the demonstrations (every step is the expert's).
+0..n). Round 0 holds the demonstrations (every step is the expert's). Where the chain has a behaviour-cloning
+baseline (`<D>-bc`, from `hgdagger experiment`) evaluated on the same seeds, it is shown beside the rounds.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hgdagger.rounds import load_evaluation, round_checkpoint
+from hgdagger.rounds import baseline_dataset, load_evaluation, round_checkpoint
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json
 
@@ -57,7 +58,7 @@ def round_report(path: Path) -> list[dict]:
                **intervention_summary(ds.episode_table(n), ds.schema.fps)}
         ckpt = round_checkpoint(path, n)
         row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, autonomous_progress=None,
-                   eval_episodes=None, train_steps=None, train_seconds=None)
+                   eval_episodes=None, eval_seed=None, train_steps=None, train_seconds=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -67,12 +68,37 @@ def round_report(path: Path) -> list[dict]:
             if ev is not None:
                 row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
-                           eval_episodes=ev["episodes"])
+                           eval_episodes=ev["episodes"], eval_seed=ev["seed"])
         rows.append(row)
     return rows
 
 
-def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
+def baseline_report(path: Path, rows: list[dict]) -> dict | None:
+    """The BC baseline's checkpoint evaluated on the seeds of the chain's last evaluated round, or None when
+    there is no baseline or no evaluation of it that compares (other seeds or episode count)."""
+    evaluated = [r for r in rows if r["eval_seed"] is not None]
+    bc = baseline_dataset(path)
+    ckpt = round_checkpoint(bc, 0)
+    if not evaluated or not (bc / "dataset.json").exists() or not (ckpt / "lineage.json").exists():
+        return None
+    ev = load_evaluation(ckpt, seed=evaluated[-1]["eval_seed"], episodes=evaluated[-1]["eval_episodes"])
+    if ev is None:
+        return None
+    lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
+    return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
+            "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
+            "autonomous_success": ev["success_rate"], "autonomous_progress": ev.get("mean_progress"),
+            "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"]}
+
+
+def table_rows(rows: list[dict], baseline: dict | None) -> list[dict]:
+    """The report table's rows: the rounds, then the baseline (its intervention figures are none)."""
+    if baseline is None:
+        return rows
+    return [*rows, {**dict.fromkeys(rows[0]), **{k: v for k, v in baseline.items() if k in rows[0]}, "round": "BC"}]
+
+
+def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -103,6 +129,9 @@ def _plot(rows: list[dict], out: Path) -> dict[str, Path]:
     progressed = [r for r in evaluated if r["autonomous_progress"] is not None]
     ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
             color="#558b2f", label="mean fold progress")
+    if baseline is not None:
+        ax.axhline(100 * baseline["autonomous_success"], color="#455a64", linestyle=":",
+                   label=f"BC baseline success ({baseline['frames']:,} frames)")
     ax.set(xlabel="checkpoint of round", ylabel="%", ylim=(-5, 105), title="policy alone")
     ax.set_xticks([r["round"] for r in evaluated])
     ax.legend(fontsize=8)
@@ -128,15 +157,16 @@ def cell(row: dict, key: str, fmt: str) -> str:
     return "–" if value is None else fmt.format(value)
 
 
-def write_report(path: Path, rows: list[dict], out: Path) -> dict[str, Path]:
+def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None = None) -> dict[str, Path]:
     """PNG plots and one self-contained HTML page (the plots inlined) in `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    files = _plot(rows, out)
+    files = _plot(rows, out, baseline)
     images = "".join(
         f'<img alt="{name}" src="data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}">'
         for name, p in files.items())
     head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in COLUMNS)
-    body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>" for r in rows)
+    body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>"
+                   for r in table_rows(rows, baseline))
     page = io.StringIO()
     page.write(f"<!doctype html><html><head><meta charset='utf-8'><title>hgdagger report: {html.escape(str(path))}"
                "</title><style>body{font:14px sans-serif;margin:24px}table{border-collapse:collapse}"
@@ -144,7 +174,9 @@ def write_report(path: Path, rows: list[dict], out: Path) -> dict[str, Path]:
                f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{images}"
                "<p>Round n's intervention figures are its episodes, collected with the round n-1 checkpoint; "
                "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n)."
-               "</p></body></html>")
+               + (" The BC row is the baseline: round 0 and more expert demonstrations up to as many expert-labelled "
+                  "frames as the rounds, trained from round 0's checkpoint, evaluated on the same seeds."
+                  if baseline else "") + "</p></body></html>")
     files["html"] = out / "report.html"
     files["html"].write_text(page.getvalue())
     return files

@@ -22,6 +22,11 @@ def round_checkpoint(dataset: Path, n: int) -> Path:
     return checkpoint_root(dataset) / f"round_{n:03d}"
 
 
+def baseline_dataset(dataset: Path) -> Path:
+    """The behaviour-cloning baseline of a DAgger chain (`hgdagger experiment`): `<D>-bc` beside D, one round."""
+    return Path(dataset).with_name(f"{Path(dataset).name}-bc")
+
+
 def interrupted(checkpoint: Path) -> bool:
     """Whether `checkpoint` is the last periodic checkpoint of a training run that did not finish."""
     lineage = checkpoint / "lineage.json"

@@ -67,8 +67,12 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert bc_lineage["parent"].endswith("exp/round_000")  # the same start as the DAgger chain
     bc_round0 = json.loads((cwd / "exp-bc" / "manifest.json").read_text())["rounds"]["0"]
     assert bc_round0["copied_from"] == "exp" and bc_round0["episodes"] > manifest["rounds"]["0"]["episodes"]
+    # The report shows the baseline beside the rounds, evaluated on the same seeds: a row and a line in the plot.
+    assert bc["eval_seed"] == rows[-1]["eval_seed"] == 5000 and bc["eval_episodes"] == rows[-1]["eval_episodes"]
+    assert "<td>BC</td>" in page
     report = hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd)
-    assert report.returncode == 0 and json.loads(report.stdout)["rounds"] == rows
+    assert report.returncode == 0
+    assert json.loads(report.stdout)["rounds"] == rows and json.loads(report.stdout)["bc_baseline"] == bc
     # In an 80-column terminal the table's titles wrap, but every figure is printed whole.
     narrow = hgdagger("report", "--dataset", "./exp", cwd=cwd, env={"COLUMNS": "80"})
     assert narrow.returncode == 0 and max(len(line) for line in narrow.stdout.splitlines()) <= 80
@@ -76,6 +80,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     for row in rows:
         lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
+    assert ["BC", str(bc["episodes"]), str(bc["frames"]), "–"] in [cells[:4] for cells in printed], narrow.stdout
 
     # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
@@ -126,7 +131,7 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
     shutil.copytree(cwd / "checkpoints", work / "checkpoints")
     shutil.rmtree(work / "checkpoints" / "exp" / "round_002")
     lineage = work / "checkpoints" / "exp" / "round_002" / "lineage.json"
-    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "200",
+    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "50",
             "--json"]
     run = subprocess.Popen(args, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:  # killed (no chance to clean up) once the first periodic checkpoint is in place
@@ -137,13 +142,13 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
         run.kill()
         run.wait()
     cut = json.loads(lineage.read_text())
-    assert 0 < cut["steps"] < 200, cut["steps"]  # a checkpoint of the unfinished run
+    assert 0 < cut["steps"] < 50, cut["steps"]  # a checkpoint of the unfinished run
     # Not refused as "already holds a checkpoint": the run goes on from its step and keeps its losses.
-    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "200", "--json", cwd=work)
+    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "50", "--json", cwd=work)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["resumed"] is True
     done = json.loads(lineage.read_text())
-    assert done["steps"] == 200 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
+    assert done["steps"] == 50 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
 
 
