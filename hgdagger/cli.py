@@ -442,7 +442,11 @@ def experiment(
         for row in r["rounds"]:
             rate = "–" if row["intervention_rate"] is None else f"{row['intervention_rate']:.1%}"
             ok = "–" if row["autonomous_success"] is None else f"{row['autonomous_success']:.0%}"
-            print(f"round {row['round']}: intervention rate {rate}, autonomous success {ok}")
+            phases = r["phases"].get(str(row["round"]), {})
+            took = ", ".join(f"{k[:-2]} {phases[k] / 60:.1f}" for k in ("collect_s", "train_s", "eval_s")
+                             if k in phases)
+            print(f"round {row['round']}: intervention rate {rate}, autonomous success {ok}"
+                  + (f" (minutes: {took})" if took else ""))
         if r.get("bc_baseline"):
             print(f"BC baseline ({r['bc_baseline']['frames']} expert frames): "
                   f"autonomous success {r['bc_baseline']['autonomous_success']:.0%}")

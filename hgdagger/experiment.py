@@ -8,13 +8,18 @@ intervention round). Like the DAgger chain it starts from round 0's checkpoint a
 the chain's later rounds together, so the two differ only in where the extra expert labels come from (more
 demonstrations, or takeovers of the policy's own rollouts). Steps already done (a round that exists, a
 checkpoint that exists) are kept, so an interrupted experiment continues where it stopped.
+
+`reports/<name>/phases.json` keeps, per round, the seconds each phase (collect, train, eval) ran and what the
+simulated operator did in the collection (its takeover reasons, the episodes it gave up), added up over the
+runs of a resumed experiment (a run killed mid-phase leaves that part of the phase uncounted).
 """
 
 from __future__ import annotations
 
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,7 +41,7 @@ from hgdagger.rounds import (
 )
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
-from hgdagger.store.schema import write_json
+from hgdagger.store.schema import read_json, write_json
 from hgdagger.training import train_on_rounds
 
 
@@ -103,7 +108,34 @@ def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say)
     return ev
 
 
-def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, say) -> None:
+class PhaseLog:
+    """Per round, the seconds of each phase and the operator's counts, saved after every phase."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rounds: dict[str, dict] = read_json(path, "experiment phase log") if path.exists() else {}
+
+    @contextmanager
+    def timed(self, r: int | str, phase: str) -> Iterator[None]:
+        """Adds the seconds of the block to round r's `<phase>_s` when it finishes."""
+        t0 = time.perf_counter()
+        yield
+        self.add(r, {f"{phase}_s": time.perf_counter() - t0})
+
+    def add(self, r: int | str, counts: dict) -> None:
+        entry = self.rounds.setdefault(str(r), {})
+        for key, value in counts.items():
+            if isinstance(value, dict):
+                merged = entry.setdefault(key, {})
+                for k, v in value.items():
+                    merged[k] = merged.get(k, 0) + v
+            else:
+                entry[key] = entry.get(key, 0) + value
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        write_json(self.path, self.rounds)
+
+
+def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, log: PhaseLog, say) -> None:
     bc = baseline_dataset(cfg.dataset)
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
@@ -113,36 +145,42 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
     seed, held = cfg.seed + Dataset.open(bc).info(0).episodes, cfg.held_out()
     while Dataset.open(bc).info(0).frames < frames:
         seed = held.stop if seed in held else seed
-        record_demos(bc, scene, 1, seed)  # one more expert episode (seeds continue after the demonstrations)
+        with log.timed("bc", "collect"):  # one more expert episode (seeds continue after the demonstrations)
+            record_demos(bc, scene, 1, seed)
         seed += 1
     out = round_checkpoint(bc, 0)
     if not finished(out):
         say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
-        train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
-                        parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
-    _evaluated(out, cfg, scene, say)
+        with log.timed("bc", "train"):
+            train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
+                            parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
+    with log.timed("bc", "eval"):
+        _evaluated(out, cfg, scene, say)
 
 
 def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
     h, w = cfg.image_size
     scene = SceneConfig(image_height=h, image_width=w)
-    path, wall = cfg.dataset, {}
+    path = cfg.dataset
     start = time.perf_counter()
     _check_held_out(cfg)
+    log = PhaseLog(Path("reports") / path.name / "phases.json")
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
-        record_demos(path, scene, cfg.demo_episodes, cfg.seed)
+        with log.timed(0, "collect"):
+            record_demos(path, scene, cfg.demo_episodes, cfg.seed)
     for r in range(cfg.rounds + 1):
-        t0 = time.perf_counter()
         ds = Dataset.open(path)
         if r > 0 and (r not in ds.rounds() or ds.info(r).status == "open"):
             say(f"round {r}: collecting {cfg.episodes_per_round} episodes with the round {r - 1} policy")
             done = ds.info(r).episodes if r in ds.rounds() else 0
             if done < cfg.episodes_per_round:  # seeds from collection_seed(r), after those already run
-                collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
+                with log.timed(r, "collect"):
+                    got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
+                log.add(r, {"takeover_reasons": got["takeover_reasons"], "given_up": got["given_up"]})
         out = round_checkpoint(path, r)
         if not finished(out):  # aggregate resumes a run that was cut short
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn
@@ -151,15 +189,16 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             else:
                 steps = cfg.bc_steps if r == 0 else cfg.round_steps
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
-                aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
-                          intervention_weight=cfg.intervention_weight, draws=cfg.draws)
-        _evaluated(out, cfg, scene, say)
-        wall[r] = time.perf_counter() - t0
+                with log.timed(r, "train"):
+                    aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
+                              intervention_weight=cfg.intervention_weight, draws=cfg.draws)
+        with log.timed(r, "eval"):
+            _evaluated(out, cfg, scene, say)
     rows = round_report(path)
-    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "wall_seconds_per_round": wall}
+    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
-        _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, say)
+        _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, log, say)
         result["bc_baseline"] = baseline_report(path, rows)
     out = Path("reports") / path.name
     files = write_report(path, rows, out, result.get("bc_baseline"))

@@ -82,6 +82,16 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
     assert ["BC", str(bc["episodes"]), str(bc["frames"]), "–"] in [cells[:4] for cells in printed], narrow.stdout
 
+    # Each round's phases were timed, and what the simulated operator did is kept beside them.
+    phases = json.loads((cwd / "reports" / "exp" / "phases.json").read_text())
+    assert phases == result["phases"]
+    for r in ("0", "1", "2", "bc"):
+        assert all(phases[r][k] > 0 for k in ("collect_s", "eval_s", "train_s")), phases[r]
+    for r in (1, 2):
+        table = Dataset.open(cwd / "exp").episode_table(r)
+        assert sum(phases[str(r)]["takeover_reasons"].values()) == table["takeovers"].sum()
+        assert 0 <= phases[str(r)]["given_up"] <= len(table["steps"])
+
     # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
     assert seeds == {0: [0, 1], 1: [10_000], 2: [20_000]}
