@@ -19,7 +19,7 @@ from __future__ import annotations
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -98,14 +98,15 @@ def _check_held_out(cfg: ExperimentConfig) -> None:
                                  "seeds it was recorded with.")
 
 
-def _evaluated(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, say) -> dict:
-    """The checkpoint's evaluation on the held-out seeds; run only if it holds none yet (a resumed run)."""
-    ev = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
-                         image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint))
-    if ev is None:
+def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed: AbstractContextManager,
+              say) -> None:
+    """Evaluate the checkpoint on the held-out seeds (timed) unless it already holds that evaluation."""
+    kept = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
+                           image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint))
+    if kept is None:
         say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
-        ev = evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
-    return ev
+        with timed:
+            evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
 
 
 class PhaseLog:
@@ -156,8 +157,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         with log.timed("bc", "train"):
             train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
                             parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
-    with log.timed("bc", "eval"):
-        _evaluated(out, cfg, scene, say)
+    _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
 def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
@@ -192,8 +192,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 with log.timed(r, "train"):
                     aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
                               intervention_weight=cfg.intervention_weight, draws=cfg.draws)
-        with log.timed(r, "eval"):
-            _evaluated(out, cfg, scene, say)
+        _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
     rows = round_report(path)
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds}
     if cfg.baseline:

@@ -112,6 +112,21 @@ def test_an_experiment_refuses_held_out_seeds_it_trains_on_and_writes_nothing(ex
     assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*")) == before
 
 
+def test_a_finished_experiment_run_again_redoes_nothing_and_prints_its_phases(experiment):
+    cwd, result = experiment
+    kept = sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts)
+    again = hgdagger("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1",
+                     "--bc-steps", "4", "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64",
+                     "--dataset", "./exp", cwd=cwd)
+    assert again.returncode == 0, again.stderr
+    assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts) == kept
+    assert json.loads((cwd / "reports" / "exp" / "phases.json").read_text()) == result["phases"]
+    minutes = result["phases"]["1"]
+    assert (f"round 1: intervention rate {result['rounds'][1]['intervention_rate']:.1%}, autonomous success "
+            f"{result['rounds'][1]['autonomous_success']:.0%} (minutes: collect {minutes['collect_s'] / 60:.1f}, "
+            f"train {minutes['train_s'] / 60:.1f}, eval {minutes['eval_s'] / 60:.1f})") in again.stdout
+
+
 def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
     cwd, _ = experiment
     refused(hgdagger("aggregate", "--round", "3", "--dataset", "./exp", cwd=cwd), "round 3 of exp does not exist")
