@@ -19,6 +19,9 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Human-gated DAgger for a flow-matching VLA folding cloth in MuJoCo.")
 _state = {"debug": False}
 DRAWS_HELP = "Flow noise draws per sample and backbone pass (more signal per step for a little more time)."
+TIME_LIMIT_HELP = "Seconds of simulated time an episode may run (default: the task's, 20 s for the towel)."
+FAILED_WEIGHT_HELP = ("Draw each frame of an episode that did not fold this many times as often as one of an "
+                      "episode that did (0 leaves them out); 1 = plain.")
 
 
 @app.callback()
@@ -50,6 +53,7 @@ def eval_(
     crumple: Annotated[bool, typer.Option(help="Drop the cloth from a height before each episode.")] = False,
     perturb: Annotated[float, typer.Option(min=0.0, help="Seconds of random arm motion before the policy.")] = 0.0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     commit: Annotated[int | None, typer.Option(
         min=0, help="Planned actions a checkpoint keeps at each replan (0: redraw the whole chunk; "
                     "default: its longest trained RTC delay).")] = None,
@@ -69,7 +73,7 @@ def eval_(
         raise UsageError(f"seed {seed} is negative; use a seed >= 0.")
     get_task(task)
     h, w = _image_size(image_size)
-    config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple)
+    config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple, time_limit=time_limit)
     if policy != "expert" and not (Path(policy) / "model.safetensors").exists():
         raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
     with Progress(transient=True, disable=as_json) as bar:
@@ -326,6 +330,7 @@ def aggregate(
     from_scratch: Annotated[bool, typer.Option(help="Train a fresh policy instead of continuing round N-1's.")] = False,
     intervention_weight: Annotated[float, typer.Option(help="Draw each intervention frame this many times as "
                                                        "often as a demonstration frame (IWR); 1 = plain.")] = 1.0,
+    failed_weight: Annotated[float, typer.Option(help=FAILED_WEIGHT_HELP)] = 1.0,
     overwrite: Annotated[bool, typer.Option(help="Train round N's checkpoint again if it exists.")] = False,
     draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     nproc: Annotated[int, typer.Option(min=1, help="Processes (GPUs) to train on, through torchrun.")] = 1,
@@ -361,7 +366,8 @@ def aggregate(
                   disable=as_json or not first_rank) as bar:
         job = bar.add_task(f"aggregate rounds 0..{round_number} -> {out}", total=steps, loss=float("nan"))
         result = run(path, round_number, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
-                     from_scratch=from_scratch, intervention_weight=intervention_weight, overwrite=overwrite,
+                     from_scratch=from_scratch, intervention_weight=intervention_weight,
+                     failed_weight=failed_weight, overwrite=overwrite,
                      draws=draws, progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     if not first_rank:
         return
@@ -423,9 +429,11 @@ def experiment(
     eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round.")] = 20,
     eval_seed: Annotated[int, typer.Option(min=0, help="First held-out evaluation seed.")] = 5000,
     intervention_weight: Annotated[float, typer.Option(help="IWR weight of intervention frames.")] = 1.0,
+    failed_weight: Annotated[float, typer.Option(help=FAILED_WEIGHT_HELP)] = 1.0,
     baseline: Annotated[bool, typer.Option(help="Also train the BC baseline at equal expert frames.")] = True,
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "experiment",
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
@@ -434,8 +442,8 @@ def experiment(
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
                            batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
-                           intervention_weight=intervention_weight, baseline=baseline,
-                           image_size=_image_size(image_size))
+                           intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
+                           image_size=_image_size(image_size), time_limit=time_limit)
     result = run_experiment(cfg, say=(lambda m: print(m, file=sys.stderr)) if as_json else print)
 
     def render(r: dict) -> None:

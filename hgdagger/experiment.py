@@ -39,7 +39,7 @@ from hgdagger.rounds import (
     load_evaluation,
     round_checkpoint,
 )
-from hgdagger.scene import SceneConfig
+from hgdagger.scene import SceneConfig, get_task
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json, write_json
 from hgdagger.training import train_on_rounds
@@ -59,8 +59,10 @@ class ExperimentConfig:
     eval_seed: int = 5000  # held out: demonstrations use seeds from `seed`, round r collects from 10,000 r
     seed: int = 0
     intervention_weight: float = 1.0
+    failed_weight: float = 1.0  # of frames of episodes that did not fold, in the chain and the baseline alike
     baseline: bool = True
     image_size: tuple[int, int] = (240, 320)
+    time_limit: float | None = None  # s per episode; None: the task's own
 
     def __post_init__(self) -> None:
         counts = ("rounds", "demo_episodes", "episodes_per_round", "bc_steps", "round_steps", "batch_size",
@@ -68,8 +70,9 @@ class ExperimentConfig:
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
-        if self.intervention_weight <= 0 or min(self.seed, self.eval_seed) < 0:
-            raise UsageError("experiment: the intervention weight must be positive and seeds non-negative.")
+        if self.intervention_weight <= 0 or self.failed_weight < 0 or min(self.seed, self.eval_seed) < 0:
+            raise UsageError("experiment: the intervention weight must be positive, the failed weight and seeds "
+                             "non-negative.")
         held = self.held_out()
         planned = {"the demonstrations": range(self.seed, self.seed + self.demo_episodes)}
         planned |= {f"round {r}'s collection": range(collection_seed(r), collection_seed(r) + self.episodes_per_round)
@@ -102,7 +105,8 @@ def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed
               say) -> None:
     """Evaluate the checkpoint on the held-out seeds (timed) unless it already holds that evaluation."""
     kept = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
-                           image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint))
+                           image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint),
+                           time_limit=scene.time_limit or get_task(scene.task).time_limit)
     if kept is None:
         say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
         with timed:
@@ -156,13 +160,14 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             Dataset.open(bc).seal(0)
         with log.timed("bc", "train"):
             train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
-                            parent=round_checkpoint(cfg.dataset, 0), draws=cfg.draws, resume=interrupted(out))
+                            parent=round_checkpoint(cfg.dataset, 0), failed_weight=cfg.failed_weight, draws=cfg.draws,
+                            resume=interrupted(out))
     _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
 def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
     h, w = cfg.image_size
-    scene = SceneConfig(image_height=h, image_width=w)
+    scene = SceneConfig(image_height=h, image_width=w, time_limit=cfg.time_limit)
     path = cfg.dataset
     start = time.perf_counter()
     _check_held_out(cfg)
@@ -191,7 +196,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
                     aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
-                              intervention_weight=cfg.intervention_weight, draws=cfg.draws)
+                              intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
+                              draws=cfg.draws)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
     rows = round_report(path)
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds}

@@ -90,12 +90,11 @@ EVALUATIONS = "evaluations.json"
 
 
 def save_evaluation(checkpoint: Path, result: dict) -> None:
-    """Keep an `eval` summary (without its per-episode list) in the checkpoint's folder, newest last."""
+    """Keep an `eval` result in the checkpoint's folder, newest last, with its per-episode list (seed, success,
+    progress, ...) so that two checkpoints evaluated on the same seeds can be compared episode by episode."""
     path = checkpoint / EVALUATIONS
     kept = read_json(path, "evaluation log") if path.exists() else []
-    summary = {k: v for k, v in result.items() if k != "results"}
-    summary["evaluated"] = time.time()
-    write_json(path, [*kept, summary])
+    write_json(path, [*kept, {**result, "evaluated": time.time()}])
 
 
 def load_evaluation(checkpoint: Path, **match) -> dict | None:
@@ -150,19 +149,23 @@ CONTINUE_LR = 1e-4  # of a round that continues from the last one: fine-tuning a
 
 def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8,
               lr: float | None = None, from_scratch: bool = False, intervention_weight: float = 1.0,
-              overwrite: bool = False, draws: int = 1, progress=None) -> dict:
+              failed_weight: float = 1.0, overwrite: bool = False, draws: int = 1, progress=None) -> dict:
     """Seal round `n` (and any open round before it), train on rounds 0..n (D <- D ∪ D_int) from the round n-1
     checkpoint (or a fresh `preset` with `from_scratch`, or for round 0), into `round_checkpoint(path, n)`.
     `lr` defaults to CONTINUE_LR when continuing and FRESH_LR otherwise.
 
     `intervention_weight` scales how often each intervention frame (rounds >= 1) is drawn relative to a
     demonstration frame (intervention-weighted regression, as in Sirius/IWR); 1 is plain aggregation.
+    `failed_weight` scales how often the frames of episodes that did not fold in the end are drawn, in every
+    round (0 leaves out an operator's takeovers that did not rescue the episode); 1 is plain aggregation.
     A run of round n that was cut short (its folder holds a periodic checkpoint) is resumed, not refused.
     """
     from hgdagger.training import train_on_rounds  # torch is imported only when training
 
     if intervention_weight <= 0:
         raise UsageError(f"--intervention-weight must be positive, not {intervention_weight}.")
+    if failed_weight < 0:
+        raise UsageError(f"--failed-weight must be 0 or more, not {failed_weight}.")
     ds = Dataset.open(path)
     check_rounds(ds, path, n)
     parent = None if n == 0 or from_scratch else round_checkpoint(path, n - 1)
@@ -180,7 +183,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     lr = lr if lr is not None else (FRESH_LR if parent is None else CONTINUE_LR)
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
     result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
-                             lr=lr, parent=parent, weights=weights, draws=draws, resume=resume,
-                             progress=progress)
+                             lr=lr, parent=parent, weights=weights, failed_weight=failed_weight, draws=draws,
+                             resume=resume, progress=progress)
     return {**result, "round": n, "sealed": sealed, "parent": str(parent) if parent else None, "resumed": resume,
             "hashes": {str(k): ds.info(k).hash for k in range(n + 1)}}

@@ -46,9 +46,10 @@ def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, came
 
 def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "tiny", steps: int = 1000,
                     batch_size: int = 8, lr: float = 3e-4, parent: Path | None = None,
-                    weights: dict[int, float] | None = None, resume: bool = False, draws: int = 1,
-                    progress: Callable[[int, float], None] | None = None) -> dict:
-    """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage."""
+                    weights: dict[int, float] | None = None, failed_weight: float = 1.0, resume: bool = False,
+                    draws: int = 1, progress: Callable[[int, float], None] | None = None) -> dict:
+    """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage.
+    `weights` and `failed_weight` are the sampler's (ChunkSampler)."""
     ds = Dataset.open(dataset)
     for n in rounds:
         ds.info(n)  # an unknown round is refused here; empty ones add nothing (the sampler needs some frames)
@@ -71,10 +72,12 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     if cameras != cfg.cameras:
         raise UsageError(f"the policy needs cameras {cfg.cameras}; {dataset} has {ds.schema.cameras}.")
     # Under torchrun each rank draws its own samples (its shard of the stream).
-    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights, seed=int(os.environ.get("RANK", "0")))
+    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights, seed=int(os.environ.get("RANK", "0")),
+                           failed_weight=failed_weight)
     lineage = {"dataset": str(dataset), "rounds": {str(n): ds.info(n).hash for n in rounds},
                "parent": str(parent) if parent else None, "preset": cfg.name, "batch_size": batch_size,
-               "frames": len(sampler), "weights": weights, "started": time.time()}
+               "frames": len(sampler), "weights": weights,
+               "failed_weight": failed_weight, "started": time.time()}
     losses = train(policy, batches(sampler, ds.schema.tasks, batch_size, cameras),
                    TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5),
                                draws=draws),

@@ -25,6 +25,15 @@ def test_eval_expert_reports_success_and_completion_time_as_json():
     assert out["mean_progress"] == pytest.approx(sum(e["progress"] for e in out["results"]) / 2)
 
 
+def test_eval_with_a_shorter_time_limit_ends_episodes_there_and_counts_failures_as_it():
+    # The expert folds in about 4 s of simulated time; 1.5 s is too short for any fold.
+    r = hgdagger("eval", "--policy", "expert", "--episodes", "1", "--seed", "5000", "--time-limit", "1.5", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["time_limit"] == 1.5 and out["success_rate"] == 0 and out["mean_completion_time"] == 1.5
+    assert out["results"][0]["steps"] == 75  # 1.5 s at 50 Hz
+
+
 @pytest.mark.parametrize(
     "args, needle",
     [
@@ -33,6 +42,7 @@ def test_eval_expert_reports_success_and_completion_time_as_json():
         (["eval", "--image-size", "8x8"], "image height 8 is out of range"),
         (["eval", "--image-size", "big"], "not HEIGHTxWIDTH"),
         (["eval", "--policy", "/no/such/ckpt"], "no checkpoint at"),
+        (["eval", "--time-limit", "0"], "time limit 0 s is not positive"),
         (["bench", "physics"], "unknown benchmark 'physics'"),
     ],
 )

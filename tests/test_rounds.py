@@ -25,12 +25,16 @@ def refused(r: subprocess.CompletedProcess, needle: str) -> None:
     assert len(lines) == 1 and needle in lines[0], r.stderr
 
 
+# A failure counts as the time limit; at 10 s (instead of the towel's 20) an untrained policy's episodes end sooner.
+EXPERIMENT = ("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1", "--bc-steps", "4",
+              "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64", "--time-limit", "10",
+              "--failed-weight", "0.5")
+
+
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory) -> tuple[Path, dict]:
     cwd = tmp_path_factory.mktemp("experiment")
-    r = hgdagger("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1",
-                 "--bc-steps", "4", "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64",
-                 "--dataset", "./exp", "--json", cwd=cwd)
+    r = hgdagger(*EXPERIMENT, "--dataset", "./exp", "--json", cwd=cwd)
     assert r.returncode == 0, r.stderr
     return cwd, json.loads(r.stdout)
 
@@ -52,12 +56,13 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         table = Dataset.open(cwd / "exp").episode_table(row["round"])  # rescued: takeover episodes that folded
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
-        assert row["completion_time_s"] == 20.0 or row["autonomous_success"] > 0  # failures count as the limit
+        assert row["completion_time_s"] == 10.0 or row["autonomous_success"] > 0  # failures count as the limit
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
     hashes = {str(n): manifest["rounds"][str(n)]["hash"] for n in range(3)}
     lineage = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "lineage.json").read_text())
     assert lineage["rounds"] == hashes and all(hashes.values())
     assert lineage["parent"].endswith("round_001") and lineage["steps"] == 2 and len(lineage["loss_curve"]) == 2
+    assert lineage["failed_weight"] == 0.5
     page = (cwd / result["files"]["html"]).read_text()
     assert page.count("data:image/png;base64,") == 2 and "intervention rate" in page
     assert (cwd / result["files"]["intervention"]).stat().st_size > 1000
@@ -65,6 +70,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 2 * 2
     bc_lineage = json.loads((cwd / "checkpoints" / "exp-bc" / "round_000" / "lineage.json").read_text())
     assert bc_lineage["parent"].endswith("exp/round_000")  # the same start as the DAgger chain
+    assert bc_lineage["failed_weight"] == 0.5  # and the same weighting
     bc_round0 = json.loads((cwd / "exp-bc" / "manifest.json").read_text())["rounds"]["0"]
     assert bc_round0["copied_from"] == "exp" and bc_round0["episodes"] > manifest["rounds"]["0"]["episodes"]
     # The report shows the baseline beside the rounds, evaluated on the same seeds: a row and a line in the plot.
@@ -100,14 +106,12 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
 def test_an_experiment_refuses_held_out_seeds_it_trains_on_and_writes_nothing(experiment):
     cwd, _ = experiment
     before = sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*"))
-    common = ["experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1", "--bc-steps", "4",
-              "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64"]
-    refused(hgdagger(*common, "--dataset", "./exp", "--eval-seed", "20000", cwd=cwd),
+    refused(hgdagger(*EXPERIMENT, "--dataset", "./exp", "--eval-seed", "20000", cwd=cwd),
             "the held-out seeds 20000-20000 overlap round 2's collection")
     # Seed 2 is outside every planned range, but the baseline recorded an extra expert episode with it.
     bc_seeds = Dataset.open(cwd / "exp-bc").episode_table(0)["seed"].tolist()
     assert bc_seeds[:3] == [0, 1, 2]
-    refused(hgdagger(*common, "--dataset", "./exp", "--eval-seed", "2", cwd=cwd),
+    refused(hgdagger(*EXPERIMENT, "--dataset", "./exp", "--eval-seed", "2", cwd=cwd),
             "round 0 of exp-bc holds episodes of the held-out seeds")
     assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*")) == before
 
@@ -115,9 +119,7 @@ def test_an_experiment_refuses_held_out_seeds_it_trains_on_and_writes_nothing(ex
 def test_a_finished_experiment_run_again_redoes_nothing_and_prints_its_phases(experiment):
     cwd, result = experiment
     kept = sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts)
-    again = hgdagger("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1",
-                     "--bc-steps", "4", "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64",
-                     "--dataset", "./exp", cwd=cwd)
+    again = hgdagger(*EXPERIMENT, "--dataset", "./exp", cwd=cwd)
     assert again.returncode == 0, again.stderr
     assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts) == kept
     assert json.loads((cwd / "reports" / "exp" / "phases.json").read_text()) == result["phases"]
@@ -182,9 +184,10 @@ def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment
     # The experiment's own evaluations ran on held-out seeds.
     kept = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "evaluations.json").read_text())
     assert [e["seeds_in_training"] for e in kept] == [0]
+    assert [r["seed"] for r in kept[0]["results"]] == [5000]  # episode by episode, for paired comparisons
     # Round 1 collected seed 10,000; round 2's checkpoint trained on it (and its parents on round 0's 0 and 1).
     r = hgdagger("eval", "--policy", "checkpoints/exp/round_002", "--episodes", "1", "--seed", "10000",
-                 "--image-size", "48x64", "--json", cwd=cwd)
+                 "--image-size", "48x64", "--time-limit", "10", "--json", cwd=cwd)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["seeds_in_training"] == 1
+    assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 10
     assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr

@@ -14,7 +14,7 @@ import pytest
 from hgdagger.errors import UsageError
 from hgdagger.scene import STATE_NAMES, Observation
 from hgdagger.store import Dataset, Recorder, Schema
-from hgdagger.store.sampler import ChunkSampler
+from hgdagger.store.sampler import ChunkSampler, folded_frames
 from hgdagger.store.verify import verify
 
 SCHEMA = Schema(fps=50, cameras=("top", "left_wrist"), image_size=(24, 32), state_names=STATE_NAMES,
@@ -134,6 +134,20 @@ def test_sampler_round_weights(ds):
     sampler = ChunkSampler(ds, [0, 1], horizon=3, weights={0: 1.0, 1: 3.0}, seed=0)
     share = (sampler.sample(4000, images=False).round == 1).mean()
     assert 0.72 < share < 0.78
+
+
+def test_sampler_draws_the_frames_of_episodes_that_did_not_fold_by_their_weight(ds):
+    # record(): even episodes fold. Episode 1 (10 frames in 5 segments) does not; 0 and 2 (20 frames each) do.
+    record(ds, 1, [[1] * 20, [0, 1, 1, 0] * 5, [1] * 20])
+    episode_of = ds.reader(1).read("observation.state")[:, 0] // 1000
+    assert folded_frames(ds.reader(1)).tolist() == (episode_of != 1).tolist()
+    left_out = ChunkSampler(ds, [1], horizon=3, seed=0, failed_weight=0.0)
+    assert len(left_out) == 50 and set(left_out.sample(500, images=False).state[:, 0] // 1000) == {0, 2}
+    tripled = ChunkSampler(ds, [1], horizon=3, seed=0, failed_weight=3.0)
+    share = (tripled.sample(4000, images=False).state[:, 0] // 1000 == 1).mean()
+    assert 0.40 < share < 0.46  # 30 / (40 + 30)
+    with pytest.raises(UsageError, match="negative"):
+        ChunkSampler(ds, [1], horizon=3, failed_weight=-1.0)
 
 
 def test_recording_does_not_stall_the_control_loop(ds):

@@ -28,6 +28,7 @@ class SceneConfig:
     iterations: int = 100
     tolerance: float = 1e-6
     crumple: bool = False  # drop the cloth from a height before the episode starts
+    time_limit: float | None = None  # s of simulated time per episode; None: the task's own (Task.time_limit)
     visual_keep: float = 0.1  # share of visual-mesh faces kept by decimation (1.0 = shipped meshes)
     position_jitter: float = 0.03  # m, uniform in x and y
     yaw_jitter: float = 0.25  # rad, uniform
@@ -50,6 +51,8 @@ class SceneConfig:
             raise UsageError(
                 f"the control period 1/{self.control_hz:g} s is not a whole number of {self.timestep:g} s steps."
             )
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise UsageError(f"time limit {self.time_limit:g} s is not positive; give the seconds an episode may run.")
         if not 0.0 < self.visual_keep <= 1.0:
             raise UsageError("visual_keep must be in (0, 1].")
         if not 0.0 <= self.size_jitter < 0.5:

@@ -7,7 +7,7 @@ episode on success, on the time limit or when the simulation blows up (never rai
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -70,6 +70,8 @@ class FoldingScene:
     def __init__(self, config: SceneConfig | None = None) -> None:
         self.config = config or SceneConfig()
         self.task = get_task(self.config.task)
+        if self.config.time_limit is not None:
+            self.task = replace(self.task, time_limit=self.config.time_limit)
         self.instruction = self.task.instruction  # what the policy is told (an operator may reword it)
         j = self.config.size_jitter
         self.scales = tuple(np.linspace(1 - j, 1 + j, SCALES)) if j > 0 else (1.0,)

@@ -2,7 +2,9 @@
 
 States, actions and the segment index of every committed frame of the chosen rounds are held in memory
 (14 floats each); images are read from zarr on demand (IMAGE_CHUNK frames per decompression, in threads). Per-round
-weights scale how often a round's frames are drawn (e.g. to up-weight intervention rounds).
+weights scale how often a round's frames are drawn (e.g. to up-weight intervention rounds), and `failed_weight`
+how often those of episodes that did not fold are (0 leaves them out; an episode cut short by a crash counts
+as not folded).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from hgdagger.errors import UsageError
 from hgdagger.store.dataset import Dataset
+from hgdagger.store.rounds import RoundReader
 
 
 @dataclass(frozen=True)
@@ -30,11 +33,24 @@ class Batch:
     frame: np.ndarray
 
 
+def folded_frames(reader: RoundReader) -> np.ndarray:
+    """(frames,) bool: whether the episode each committed frame of a round belongs to folded in the end."""
+    segments, success = reader.segments(), reader.episodes()["success"]
+    episode = segments[:, 0]
+    folded = np.zeros(len(episode), dtype=bool)
+    known = episode < len(success)  # an episode cut short has segments but no row yet
+    folded[known] = success[episode[known]]
+    return np.repeat(folded, np.diff(np.concatenate([[0], reader.segment_ends()])))
+
+
 class ChunkSampler:
     def __init__(self, dataset: Dataset, rounds: list[int], horizon: int,
-                 weights: dict[int, float] | None = None, seed: int = 0) -> None:
+                 weights: dict[int, float] | None = None, seed: int = 0, failed_weight: float = 1.0) -> None:
         if horizon < 1:
             raise UsageError("the action horizon must be at least 1.")
+        if failed_weight < 0:
+            raise UsageError(f"the weight of failed episodes' frames {failed_weight} is negative; use 0 to leave "
+                             "them out, 1 to draw them like any other.")
         self.horizon, self.rng = horizon, np.random.default_rng(seed)
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="hgdagger-sampler")
         self.readers = {n: dataset.reader(n) for n in rounds}
@@ -53,13 +69,14 @@ class ChunkSampler:
             if w < 0:
                 raise UsageError(f"round weight {w} for round {n} is negative.")
             index.append(np.stack([np.full(r.frames, n), np.arange(r.frames)], axis=1))
-            probs.append(np.full(r.frames, w))
+            probs.append(w * np.where(folded_frames(r), 1.0, failed_weight))
         if not index:
             raise UsageError(f"rounds {rounds} hold no frames to train on; record demonstrations first.")
         self.index = np.concatenate(index)
         p = np.concatenate(probs)
         if p.sum() <= 0:
-            raise UsageError("all round weights are zero.")
+            raise UsageError("every frame has weight zero (round weights, or only failed episodes with a failed "
+                             "weight of 0); give some frames a positive weight.")
         self.p = p / p.sum()
 
     def __len__(self) -> int:
