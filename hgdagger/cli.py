@@ -154,7 +154,7 @@ def _session_policy(policy: str | None, path: Path) -> str:
     return policy
 
 
-def _session_scene(task: str, image_size: str | None, path: Path):
+def _session_scene(task: str, image_size: str | None, path: Path, time_limit: float | None):
     """The scene of a session recording into `path`: its cameras' size is the dataset's unless given."""
     from hgdagger.scene import SceneConfig, get_task
     from hgdagger.store import Dataset
@@ -164,7 +164,7 @@ def _session_scene(task: str, image_size: str | None, path: Path):
         h, w = Dataset.open(path).schema.image_size if (path / "dataset.json").exists() else (240, 320)
     else:
         h, w = _image_size(image_size)
-    return SceneConfig(task=task, image_height=h, image_width=w)
+    return SceneConfig(task=task, image_height=h, image_width=w, time_limit=time_limit)
 
 
 def _session_round(round_number: int | None, path: Path, config) -> int:
@@ -200,12 +200,11 @@ def collect(
     executor: Annotated[str, typer.Option(help="Chunk execution: sync (reproducible) or rtc (threaded).")] = "sync",
     image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
                                                    "else 240x320).")] = None,
+    time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The gated session without a browser: the simulated operator takes over when the policy goes wrong."""
     from rich.progress import Progress
-
-    from hgdagger.collect import collect as run
 
     if operator != "scripted":
         raise UsageError(f"unknown operator {operator!r}; `collect` runs the simulated operator: --operator scripted "
@@ -213,9 +212,11 @@ def collect(
     if executor not in ("sync", "rtc"):
         raise UsageError(f"unknown executor mode {executor!r}; use sync or rtc.")
     path = dataset_path(dataset)
-    config = _session_scene(task, image_size, path)
+    config = _session_scene(task, image_size, path, time_limit)
     n = _session_round(round_number, path, config)
     spec = _session_policy(policy, path)
+    from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
+
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"collect round {n} -> {path}", total=episodes)
         result = run(path, config, spec, n, episodes, seed, mode=executor, progress=lambda r: bar.advance(job))
@@ -302,10 +303,18 @@ def train_cmd(
     """Train the flow-matching policy on rounds of a dataset (under torchrun: data-parallel)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from hgdagger.training import train_on_rounds
+    from hgdagger.store import Dataset
 
     path = dataset_path(dataset)
-    chosen = [int(x) for x in rounds.split(",")]
+    try:
+        chosen = [int(x) for x in rounds.split(",")]
+    except ValueError:
+        raise UsageError(f"--rounds {rounds!r} is not a comma-separated list of round numbers, e.g. 0,1,2.") from None
+    ds = Dataset.open(path)
+    for n in chosen:
+        ds.info(n)  # an unknown round is refused before torch is imported (seconds)
+    from hgdagger.training import train_on_rounds
+
     out = out or Path("checkpoints") / path.name / "train"
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
@@ -526,6 +535,7 @@ def serve(
                                              "start at 10,000 n and go on after the episodes it holds).")] = None,
     image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
                                                    "else 240x320).")] = None,
+    time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     camera_fps: Annotated[float, typer.Option(help="Camera feed rate in the browser.")] = 25.0,
     executor: Annotated[str, typer.Option(help="Chunk execution: rtc (default), naive or sync.")] = "rtc",
 ) -> None:
@@ -535,7 +545,7 @@ def serve(
     if executor not in MODES:
         raise UsageError(f"unknown executor mode {executor!r}; use one of {', '.join(MODES)}.")
     path = dataset_path(dataset)
-    config = _session_scene(task, image_size, path)
+    config = _session_scene(task, image_size, path, time_limit)
     n = _session_round(round_number, path, config)
     spec = _session_policy(policy, path)
     from ui.app import ServeConfig

@@ -160,8 +160,6 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     round (0 leaves out an operator's takeovers that did not rescue the episode); 1 is plain aggregation.
     A run of round n that was cut short (its folder holds a periodic checkpoint) is resumed, not refused.
     """
-    from hgdagger.training import train_on_rounds  # torch is imported only when training
-
     if intervention_weight <= 0:
         raise UsageError(f"--intervention-weight must be positive, not {intervention_weight}.")
     if failed_weight < 0:
@@ -179,6 +177,8 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     resume = interrupted(out) and not overwrite  # a run cut short (a crash, a kill) continues where it stopped
     if (out / "model.safetensors").exists() and not (overwrite or resume):
         raise UsageError(f"{out} already holds a checkpoint of round {n}; pass --overwrite to train it again.")
+    from hgdagger.training import train_on_rounds  # torch (seconds) only once the rounds are checked
+
     sealed = seal_through(ds, n)
     lr = lr if lr is not None else (FRESH_LR if parent is None else CONTINUE_LR)
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}

@@ -151,9 +151,11 @@ def test_train_on_demos_then_evaluate_the_checkpoint(demos, tmp_path):
     lineage = json.loads((ckpt / "lineage.json").read_text())
     assert lineage["rounds"] == {"0": None} and len(lineage["loss_curve"]) == 4  # round 0 is still open
     r = hgdagger("eval", "--policy", str(ckpt), "--episodes", "1", "--seed", "5000", "--image-size", "48x64",
-                 "--json")
+                 "--time-limit", "5", "--json")
     assert r.returncode == 0, r.stderr
     result = json.loads(r.stdout)["results"][0]
-    assert result["steps"] > 0 and result["duration"] <= 20.0
+    assert 0 < result["steps"] <= 250 and result["duration"] <= 5.0  # 5 s at 50 Hz
     one_line_error(hgdagger("train", "--dataset", str(demos), "--rounds", "4", "--steps", "1",
                             "--out", str(tmp_path / "x")), "round 4 does not exist")
+    one_line_error(hgdagger("train", "--dataset", str(demos), "--rounds", "0,one", "--out", str(tmp_path / "x")),
+                   "is not a comma-separated list")

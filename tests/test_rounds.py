@@ -158,7 +158,7 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
     shutil.copytree(cwd / "checkpoints", work / "checkpoints")
     shutil.rmtree(work / "checkpoints" / "exp" / "round_002")
     lineage = work / "checkpoints" / "exp" / "round_002" / "lineage.json"
-    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "50",
+    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "20",
             "--json"]
     run = subprocess.Popen(args, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:  # killed (no chance to clean up) once the first periodic checkpoint is in place
@@ -169,13 +169,13 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
         run.kill()
         run.wait()
     cut = json.loads(lineage.read_text())
-    assert 0 < cut["steps"] < 50, cut["steps"]  # a checkpoint of the unfinished run
+    assert 0 < cut["steps"] < 20, cut["steps"]  # a checkpoint of the unfinished run (one every 4 steps)
     # Not refused as "already holds a checkpoint": the run goes on from its step and keeps its losses.
-    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "50", "--json", cwd=work)
+    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "20", "--json", cwd=work)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["resumed"] is True
     done = json.loads(lineage.read_text())
-    assert done["steps"] == 50 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
+    assert done["steps"] == 20 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
 
 
