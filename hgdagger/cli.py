@@ -395,11 +395,12 @@ def report(
 ) -> None:
     """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
     from hgdagger.report import COLUMNS, baseline_report, cell, round_report, table_rows, write_report
+    from hgdagger.rounds import report_root
 
     path = dataset_path(dataset)
     rows = round_report(path)
     baseline = baseline_report(path, rows)
-    files = write_report(path, rows, out or Path("reports") / path.name, baseline)
+    files = write_report(path, rows, out or report_root(path), baseline)
     result = {"dataset": str(path), "rounds": rows, "bc_baseline": baseline,
               "files": {k: str(v) for k, v in files.items()}}
 

@@ -37,6 +37,7 @@ from hgdagger.rounds import (
     finished,
     interrupted,
     load_evaluation,
+    report_root,
     round_checkpoint,
 )
 from hgdagger.scene import SceneConfig, get_task
@@ -171,7 +172,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     path = cfg.dataset
     start = time.perf_counter()
     _check_held_out(cfg)
-    log = PhaseLog(Path("reports") / path.name / "phases.json")
+    log = PhaseLog(report_root(path) / "phases.json")
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
@@ -205,7 +206,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
         frames = sum(row["frames"] for row in rows)
         _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, log, say)
         result["bc_baseline"] = baseline_report(path, rows)
-    out = Path("reports") / path.name
+    out = report_root(path)
     files = write_report(path, rows, out, result.get("bc_baseline"))
     result["files"] = {k: str(v) for k, v in files.items()}
     result["wall_seconds"] = time.perf_counter() - start

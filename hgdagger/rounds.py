@@ -22,6 +22,11 @@ def round_checkpoint(dataset: Path, n: int) -> Path:
     return checkpoint_root(dataset) / f"round_{n:03d}"
 
 
+def report_root(dataset: Path) -> Path:
+    """Where `hgdagger report` and `experiment` write a dataset's plots, page and logs by default."""
+    return Path("reports") / Path(dataset).name
+
+
 def baseline_dataset(dataset: Path) -> Path:
     """The behaviour-cloning baseline of a DAgger chain (`hgdagger experiment`): `<D>-bc` beside D, one round."""
     return Path(dataset).with_name(f"{Path(dataset).name}-bc")
