@@ -23,11 +23,9 @@ from contextlib import AbstractContextManager, contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from hgdagger.collect import collect
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
-from hgdagger.policy_controller import default_commit
 from hgdagger.report import baseline_report, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
@@ -43,7 +41,6 @@ from hgdagger.rounds import (
 from hgdagger.scene import SceneConfig, get_task
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json, write_json
-from hgdagger.training import train_on_rounds
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,6 +102,7 @@ def _check_held_out(cfg: ExperimentConfig) -> None:
 def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed: AbstractContextManager,
               say) -> None:
     """Evaluate the checkpoint on the held-out seeds (timed) unless it already holds that evaluation."""
+    from hgdagger.policy_controller import default_commit  # torch (seconds): imported once the input is checked
     kept = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
                            image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint),
                            time_limit=scene.time_limit or get_task(scene.task).time_limit)
@@ -142,6 +140,7 @@ class PhaseLog:
 
 
 def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, log: PhaseLog, say) -> None:
+    from hgdagger.training import train_on_rounds
     bc = baseline_dataset(cfg.dataset)
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
@@ -172,6 +171,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     path = cfg.dataset
     start = time.perf_counter()
     _check_held_out(cfg)
+    from hgdagger.collect import collect  # torch (seconds): imported once the input is checked
     log = PhaseLog(report_root(path) / "phases.json")
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
