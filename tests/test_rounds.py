@@ -133,6 +133,8 @@ def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
     cwd, _ = experiment
     refused(hgdagger("aggregate", "--round", "3", "--dataset", "./exp", cwd=cwd), "round 3 of exp does not exist")
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=cwd), "already holds a checkpoint")
+    refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--failed-weight", "-1", "--overwrite",
+                     cwd=cwd), "--failed-weight must be 0 or more")
     # An empty round: opened by a recorder with no takeover.
     work = tmp_path / "work"
     shutil.copytree(cwd / "exp", work / "exp")
