@@ -38,7 +38,7 @@ from hgdagger.rounds import (
     report_root,
     round_checkpoint,
 )
-from hgdagger.scene import SceneConfig, get_task
+from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json, write_json
 
@@ -103,9 +103,10 @@ def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed
               say) -> None:
     """Evaluate the checkpoint on the held-out seeds (timed) unless it already holds that evaluation."""
     from hgdagger.policy_controller import default_commit  # torch (seconds): imported once the input is checked
+
     kept = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
                            image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint),
-                           time_limit=scene.time_limit or get_task(scene.task).time_limit)
+                           time_limit=scene.episode_task().time_limit)
     if kept is None:
         say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
         with timed:
@@ -141,6 +142,7 @@ class PhaseLog:
 
 def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: int, log: PhaseLog, say) -> None:
     from hgdagger.training import train_on_rounds
+
     bc = baseline_dataset(cfg.dataset)
     ds = Dataset.open(bc) if (bc / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():
@@ -172,6 +174,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     start = time.perf_counter()
     _check_held_out(cfg)
     from hgdagger.collect import collect  # torch (seconds): imported once the input is checked
+
     log = PhaseLog(report_root(path) / "phases.json")
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
     if ds is None or 0 not in ds.rounds():

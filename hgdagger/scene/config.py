@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from hgdagger.errors import UsageError
+from hgdagger.scene.garments import Task, get_task
 
 CAMERAS = ("top", "left_wrist", "right_wrist")
 SOLVERS = ("CG", "Newton")
@@ -57,6 +58,11 @@ class SceneConfig:
             raise UsageError("visual_keep must be in (0, 1].")
         if not 0.0 <= self.size_jitter < 0.5:
             raise UsageError("size_jitter must be in [0, 0.5).")
+
+    def episode_task(self) -> Task:
+        """The task as this scene runs it: the named task, with `time_limit` in place of its own if given."""
+        task = get_task(self.task)
+        return task if self.time_limit is None else replace(task, time_limit=self.time_limit)
 
     @property
     def substeps(self) -> int:

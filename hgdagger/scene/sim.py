@@ -7,14 +7,14 @@ episode on success, on the time limit or when the simulation blows up (never rai
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
 from hgdagger.errors import UsageError
 from hgdagger.scene.config import SceneConfig
-from hgdagger.scene.garments import Task, get_task
+from hgdagger.scene.garments import Task
 from hgdagger.scene.grasp import GraspAssist
 from hgdagger.scene.metrics import FoldOutcome, flat_grid, fold_outcome
 from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
@@ -69,9 +69,7 @@ class FoldingScene:
 
     def __init__(self, config: SceneConfig | None = None) -> None:
         self.config = config or SceneConfig()
-        self.task = get_task(self.config.task)
-        if self.config.time_limit is not None:
-            self.task = replace(self.task, time_limit=self.config.time_limit)
+        self.task = self.config.episode_task()
         self.instruction = self.task.instruction  # what the policy is told (an operator may reword it)
         j = self.config.size_jitter
         self.scales = tuple(np.linspace(1 - j, 1 + j, SCALES)) if j > 0 else (1.0,)
