@@ -113,6 +113,34 @@ def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed
             evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
 
 
+def _lineage_options(lineage: dict) -> dict[str, float | None]:
+    """The training options a checkpoint's lineage records, by the names `_say_if_trained_otherwise` uses."""
+    train, weights = lineage.get("train") or {}, lineage.get("weights") or {}
+    later = [w for k, w in weights.items() if k != "0"]
+    return {"steps": train.get("steps"), "batch size": lineage.get("batch_size"), "draws": train.get("draws", 1),
+            "failed weight": lineage.get("failed_weight", 1.0), "intervention weight": later[-1] if later else None}
+
+
+def _training_options(cfg: ExperimentConfig, steps: int, chain_round: int = 0) -> dict[str, float]:
+    """What this run trains a checkpoint with, by the names of `_lineage_options` (the intervention weight
+    only for the chain's rounds after the demonstrations)."""
+    asked = {"steps": steps, "batch size": cfg.batch_size, "draws": cfg.draws, "failed weight": cfg.failed_weight}
+    return asked | ({"intervention weight": cfg.intervention_weight} if chain_round > 0 else {})
+
+
+def _say_if_trained_otherwise(checkpoint: Path, r: int, asked: dict[str, float], say) -> None:
+    """A kept checkpoint is not trained again; say so when its lineage records other options than this run asks
+    (a round with no takeover holds a copy of the previous round's checkpoint, which is not this run's to judge)."""
+    lineage = read_json(checkpoint / "lineage.json", "checkpoint lineage")
+    if str(r) not in lineage.get("rounds", {}):
+        return
+    had = _lineage_options(lineage)
+    differ = [k for k, v in asked.items() if had.get(k) is not None and float(had[k]) != float(v)]
+    if differ:
+        say(f"keeping {checkpoint}, trained with {', '.join(f'{k} {had[k]:g}' for k in differ)}; this run asks "
+            f"{', '.join(f'{k} {asked[k]:g}' for k in differ)}. Delete it to train it again.")
+
+
 class PhaseLog:
     """Per round, the seconds of each phase and the operator's counts, saved after every phase."""
 
@@ -156,7 +184,9 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             record_demos(bc, scene, 1, seed)
         seed += 1
     out = round_checkpoint(bc, 0)
-    if not finished(out):
+    if finished(out):
+        _say_if_trained_otherwise(out, 0, _training_options(cfg, steps), say)
+    else:
         say(f"baseline: behaviour cloning on {Dataset.open(bc).info(0).frames} frames, {steps} more steps")
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
@@ -190,13 +220,14 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 with log.timed(r, "collect"):
                     got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
                 log.add(r, {"takeover_reasons": got["takeover_reasons"], "given_up": got["given_up"]})
-        out = round_checkpoint(path, r)
-        if not finished(out):  # aggregate resumes a run that was cut short
+        out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
+        if finished(out):
+            _say_if_trained_otherwise(out, r, _training_options(cfg, steps, chain_round=r), say)
+        else:  # aggregate resumes a run that was cut short
             if r > 0 and Dataset.open(path).info(r).frames == 0:  # no takeover at all: nothing new to learn
                 Dataset.open(path).seal(r)
                 shutil.copytree(round_checkpoint(path, r - 1), out)
             else:
-                steps = cfg.bc_steps if r == 0 else cfg.round_steps
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
                     aggregate(path, r, steps=steps, batch_size=cfg.batch_size,

@@ -129,6 +129,25 @@ def test_a_finished_experiment_run_again_redoes_nothing_and_prints_its_phases(ex
             f"train {minutes['train_s'] / 60:.1f}, eval {minutes['eval_s'] / 60:.1f})") in again.stdout
 
 
+def test_an_experiment_run_again_with_other_training_options_says_which_checkpoints_it_keeps(experiment):
+    cwd, _ = experiment
+    kept = sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts)
+    args = [a for a in EXPERIMENT if a not in ("--failed-weight", "0.5")]
+    args[args.index("--round-steps") + 1] = "3"
+    again = hgdagger(*args, "--dataset", "./exp", cwd=cwd)
+    assert again.returncode == 0, again.stderr
+    assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts) == kept
+    said = [line for line in again.stdout.splitlines() if line.startswith("keeping")]
+    assert said == [
+        "keeping checkpoints/exp/round_000, trained with failed weight 0.5; this run asks failed weight 1. "
+        "Delete it to train it again.",
+        *(f"keeping checkpoints/exp/round_00{r}, trained with steps 2, failed weight 0.5; this run asks steps 3, "
+          "failed weight 1. Delete it to train it again." for r in (1, 2)),
+        "keeping checkpoints/exp-bc/round_000, trained with steps 4, failed weight 0.5; this run asks steps 6, "
+        "failed weight 1. Delete it to train it again.",
+    ]
+
+
 def test_aggregate_refuses_bad_rounds_and_writes_nothing(experiment, tmp_path):
     cwd, _ = experiment
     refused(hgdagger("aggregate", "--round", "3", "--dataset", "./exp", cwd=cwd), "round 3 of exp does not exist")
