@@ -7,9 +7,11 @@ PYTEST_ARGS ?=
 
 .PHONY: serve test lint install clean-venv
 
+# --no-compile: byte-compiling all 21,000 installed modules takes about 110 s of CPU; Python compiles the few it
+# imports on first use instead.
 $(STAMP): pyproject.toml constraints.txt
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-compile -c constraints.txt -e '.[dev]'
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -35,35 +35,42 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
         recorder = Recorder(dataset, round_number, policy=controller.name)
         session = Session(scene, controller, operator, recorder, seed=seed, round_number=round_number)
         try:
-            reasons, given_up = drive(session, operator, episodes, progress)
+            driven = drive(session, operator, episodes, progress)
         finally:
             session.close()
     finally:
         scene.close()
     summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
-            "takeover_reasons": reasons, "given_up": given_up, "round_totals": summary}
+            "takeover_reasons": dict(Counter(r for e in driven for r in e["takeovers"])),
+            "given_up": sum(e["given_up"] for e in driven), "episodes": driven, "round_totals": summary}
 
 
 def drive(session: Session, operator: ScriptedOperator, episodes: int,
-          progress: Callable[[dict], None] | None = None) -> tuple[dict[str, int], int]:
+          progress: Callable[[dict], None] | None = None) -> list[dict]:
     """Run `session` until `episodes` episodes have ended, the simulated operator deciding before every step.
-    Returns how often it took over for each reason, and how many episodes it gave up."""
-    reasons: Counter[str] = Counter()
-    given_up, scene = 0, session.scene
+    Returns, per episode, its seed, whether it folded, the operator's reason for each takeover and whether it
+    gave the episode up."""
+    driven: list[dict] = []
+    reasons: list[str] = []  # of the episode under way
+    scene = session.scene
     while len(session.results) < episodes:
         done = len(session.results)
         decision = operator.decide(scene, session.last_info, session.gate)
         if decision == "take_over":
             session.take_over()
-            reasons[operator.reason] += 1
+            reasons.append(operator.reason)
         elif decision == "release":
             session.release()
         if decision == "give_up":
             session.mark_failure()  # ends the episode here; the next starts
-            given_up += 1
         else:
             session.tick()
-        if progress is not None and len(session.results) > done:
-            progress(session.results[-1])
-    return dict(reasons), given_up
+        if len(session.results) > done:
+            row = session.results[-1]
+            driven.append({"seed": int(row["seed"]), "success": bool(row["success"]), "takeovers": reasons,
+                           "given_up": decision == "give_up"})
+            reasons = []
+            if progress is not None:
+                progress(row)
+    return driven

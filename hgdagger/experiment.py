@@ -10,8 +10,9 @@ demonstrations, or takeovers of the policy's own rollouts). Steps already done (
 checkpoint that exists) are kept, so an interrupted experiment continues where it stopped.
 
 `reports/<name>/phases.json` keeps, per round, the seconds each phase (collect, train, eval) ran and what the
-simulated operator did in the collection (its takeover reasons, the episodes it gave up), added up over the
-runs of a resumed experiment (a run killed mid-phase leaves that part of the phase uncounted).
+simulated operator did in the collection (its takeover reasons, the episodes it gave up, both also episode by
+episode), added up over the runs of a resumed experiment (a run killed mid-phase leaves that part of the phase
+uncounted).
 """
 
 from __future__ import annotations
@@ -156,6 +157,7 @@ class PhaseLog:
         self.add(r, {f"{phase}_s": time.perf_counter() - t0})
 
     def add(self, r: int | str, counts: dict) -> None:
+        """Adds numbers to numbers, counts per key to counts, lists (per episode) after the list kept."""
         entry = self.rounds.setdefault(str(r), {})
         for key, value in counts.items():
             if isinstance(value, dict):
@@ -163,7 +165,7 @@ class PhaseLog:
                 for k, v in value.items():
                     merged[k] = merged.get(k, 0) + v
             else:
-                entry[key] = entry.get(key, 0) + value
+                entry[key] = entry.get(key, type(value)()) + value
         self.path.parent.mkdir(parents=True, exist_ok=True)
         write_json(self.path, self.rounds)
 
@@ -219,7 +221,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             if done < cfg.episodes_per_round:  # seeds from collection_seed(r), after those already run
                 with log.timed(r, "collect"):
                     got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
-                log.add(r, {"takeover_reasons": got["takeover_reasons"], "given_up": got["given_up"]})
+                log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "episodes")})
         out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
         if finished(out):
             _say_if_trained_otherwise(out, r, _training_options(cfg, steps, chain_round=r), say)

@@ -49,9 +49,9 @@ def test_the_operator_gives_up_a_fold_dragged_past_saving(scene):
     gating = GatingConfig(drift_limit=1.0, stall_time=100.0, empty_grip_time=100.0, edge_margin=1e-6)
     operator = ScriptedOperator(gating, scene_config=CONFIG)
     session = Session(scene, Overshoot(), operator, seed=904)
-    reasons, given_up = drive(session, operator, episodes=1)
+    driven = drive(session, operator, episodes=1)
     row = session.results[0]
-    assert (reasons, given_up, row["success"], row["human_steps"]) == ({}, 1, False, 0)
+    assert driven == [{"seed": 904, "success": False, "takeovers": [], "given_up": True}] and row["human_steps"] == 0
     assert "marked failed" in session.last_episode and operator.reason == "fold lost"
     # Given up well before the time limit, after the anchors had lain past the task's drift limit lost_time s.
     assert row["steps"] < 0.75 * scene.task.time_limit * CONFIG.control_hz

@@ -25,9 +25,10 @@ def refused(r: subprocess.CompletedProcess, needle: str) -> None:
     assert len(lines) == 1 and needle in lines[0], r.stderr
 
 
-# A failure counts as the time limit; at 10 s (instead of the towel's 20) an untrained policy's episodes end sooner.
+# A failure counts as the time limit; at 5 s (instead of the towel's 20) an untrained policy's episodes end sooner,
+# still after the simulated operator's 3 s stall rule has taken over.
 EXPERIMENT = ("experiment", "--rounds", "2", "--demo-episodes", "2", "--episodes-per-round", "1", "--bc-steps", "4",
-              "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64", "--time-limit", "10",
+              "--round-steps", "2", "--eval-episodes", "1", "--image-size", "48x64", "--time-limit", "5",
               "--failed-weight", "0.5")
 
 
@@ -56,7 +57,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         table = Dataset.open(cwd / "exp").episode_table(row["round"])  # rescued: takeover episodes that folded
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
-        assert row["completion_time_s"] == 10.0 or row["autonomous_success"] > 0  # failures count as the limit
+        assert row["completion_time_s"] == 5.0 or row["autonomous_success"] > 0  # failures count as the limit
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
     hashes = {str(n): manifest["rounds"][str(n)]["hash"] for n in range(3)}
     lineage = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "lineage.json").read_text())
@@ -97,6 +98,10 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         table = Dataset.open(cwd / "exp").episode_table(r)
         assert sum(phases[str(r)]["takeover_reasons"].values()) == table["takeovers"].sum()
         assert 0 <= phases[str(r)]["given_up"] <= len(table["steps"])
+        episodes = phases[str(r)]["episodes"]  # and episode by episode, in the table's order
+        assert [(e["seed"], len(e["takeovers"]), e["success"]) for e in episodes] == list(
+            zip(table["seed"].tolist(), table["takeovers"].tolist(), table["success"].tolist(), strict=True))
+        assert sum(e["given_up"] for e in episodes) == phases[str(r)]["given_up"]
 
     # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
@@ -179,7 +184,7 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
     shutil.copytree(cwd / "checkpoints", work / "checkpoints")
     shutil.rmtree(work / "checkpoints" / "exp" / "round_002")
     lineage = work / "checkpoints" / "exp" / "round_002" / "lineage.json"
-    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "20",
+    args = [sys.executable, "-m", "hgdagger.cli", "aggregate", "--round", "2", "--dataset", "./exp", "--steps", "12",
             "--json"]
     run = subprocess.Popen(args, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:  # killed (no chance to clean up) once the first periodic checkpoint is in place
@@ -190,13 +195,13 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
         run.kill()
         run.wait()
     cut = json.loads(lineage.read_text())
-    assert 0 < cut["steps"] < 20, cut["steps"]  # a checkpoint of the unfinished run (one every 4 steps)
+    assert 0 < cut["steps"] < 12, cut["steps"]  # a checkpoint of the unfinished run (one every 12 // 5 = 2 steps)
     # Not refused as "already holds a checkpoint": the run goes on from its step and keeps its losses.
-    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "20", "--json", cwd=work)
+    r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "12", "--json", cwd=work)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["resumed"] is True
     done = json.loads(lineage.read_text())
-    assert done["steps"] == 20 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
+    assert done["steps"] == 12 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
 
 
@@ -208,7 +213,7 @@ def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment
     assert [r["seed"] for r in kept[0]["results"]] == [5000]  # episode by episode, for paired comparisons
     # Round 1 collected seed 10,000; round 2's checkpoint trained on it (and its parents on round 0's 0 and 1).
     r = hgdagger("eval", "--policy", "checkpoints/exp/round_002", "--episodes", "1", "--seed", "10000",
-                 "--image-size", "48x64", "--time-limit", "10", "--json", cwd=cwd)
+                 "--image-size", "48x64", "--time-limit", "5", "--json", cwd=cwd)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 10
+    assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 5
     assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr

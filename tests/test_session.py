@@ -122,18 +122,20 @@ def test_the_simulated_operator_leaves_the_expert_alone(scene):
 def test_collect_writes_a_round_whose_episode_log_gives_the_intervention_rate(tmp_path):
     path = tmp_path / "towel"
     r = hgdagger("collect", "--operator", "scripted", "--policy", "noisy-expert", "--round", "1", "--episodes", "2",
-                 "--dataset", str(path), "--seed", "5", "--image-size", "48x64", "--time-limit", "10", "--json",
+                 "--dataset", str(path), "--seed", "5", "--image-size", "48x64", "--time-limit", "6", "--json",
                  cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     table = Dataset.open(path).episode_table(1)
     totals = out["round_totals"]
     assert totals["episodes"] == 2 and sum(out["takeover_reasons"].values()) == int(table["takeovers"].sum()) > 0
+    assert [(e["seed"], len(e["takeovers"])) for e in out["episodes"]] == list(
+        zip(table["seed"].tolist(), table["takeovers"].tolist(), strict=True))  # each takeover's reason, per episode
     assert totals["intervention_rate"] == pytest.approx(table["human_steps"].sum() / table["steps"].sum())
     assert Dataset.open(path).info(1).frames == totals["human_steps"] > 0
     # Without --seed, round n's seeds start at 10,000 n and go on after the episodes the round holds.
     more = hgdagger("collect", "--policy", "noisy-expert", "--round", "1", "--episodes", "1", "--dataset", str(path),
-                    "--image-size", "48x64", "--time-limit", "10", "--json", cwd=tmp_path)
+                    "--image-size", "48x64", "--time-limit", "6", "--json", cwd=tmp_path)
     assert more.returncode == 0, more.stderr
     assert Dataset.open(path).episode_table(1)["seed"].tolist() == [5, 6, 10_002]
     for args, needle in [(("--round", "0"), "round 0 holds the demonstrations"),

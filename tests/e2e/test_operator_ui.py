@@ -20,6 +20,8 @@ from ui.app import OperatorApp, ServeConfig
 
 CHROMIUM = shutil.which("chromium")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is a prerequisite (see README)")
+# Camera images a quarter of the default's pixels: the feeds and the training behave the same, in less time.
+SCENE = SceneConfig(image_height=120, image_width=160)
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
 
 
@@ -49,12 +51,12 @@ def project(camera, point) -> np.ndarray:
 def app(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # checkpoints/<dataset>/ is relative to the working folder
     untrained_checkpoint(tmp_path / "ckpt")  # a real tiny policy (random weights) that stays near home
-    record_demos(tmp_path / "towel", SceneConfig(), 1, seed=0)  # round 0, for "Close round & train"
+    record_demos(tmp_path / "towel", SCENE, 1, seed=0)  # round 0, for "Close round & train"
     holder, stop = {}, threading.Event()
 
     def run():  # the app is built and run on one thread (its renderer's GL context lives there)
         a = OperatorApp(ServeConfig(dataset=tmp_path / "towel", round=1, policy=str(tmp_path / "ckpt"),
-                                    scene=SceneConfig(), port=0, seed=50, train_steps=2))
+                                    scene=SCENE, port=0, seed=50, train_steps=2))
         holder["app"] = a
         try:
             while not stop.is_set():
