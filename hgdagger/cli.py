@@ -394,7 +394,7 @@ def report(
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-round figures as JSON.")] = False,
 ) -> None:
     """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
-    from hgdagger.report import COLUMNS, baseline_report, cell, round_report, table_rows, write_report
+    from hgdagger.report import COLUMNS, baseline_report, cell, paired_lines, round_report, table_rows, write_report
     from hgdagger.rounds import report_root
 
     path = dataset_path(dataset)
@@ -422,6 +422,10 @@ def report(
         for c in cells:
             table.add_row(*c)
         console.print(table)
+        pairs = paired_lines(table_rows(r["rounds"], r["bc_baseline"]))
+        if pairs:
+            print("against round 0, seed by seed (gained: folded alone here, not by round 0):")
+            print("\n".join(f"  {line}" for line in pairs))
         print(f"plots and page: {r['files']['html']}")
 
     _emit(result, as_json, render)

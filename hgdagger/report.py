@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 from pathlib import Path
 
 import numpy as np
@@ -48,8 +49,34 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
     }
 
 
+def sign_test(gained: int, lost: int) -> float:
+    """Two-sided exact sign test of a split of discordant pairs: the chance of one at least this uneven if
+    either side were as likely (1.0 with no discordant pair)."""
+    n = gained + lost
+    return min(1.0, 2 * sum(math.comb(n, k) for k in range(min(gained, lost) + 1)) / 2 ** n) if n else 1.0
+
+
+def paired(before: dict, after: dict) -> dict | None:
+    """Two evaluations of the same seeds, episode by episode: the seeds `after` folds and `before` does not
+    (gained), the reverse (lost), and the sign test's p of that split. None unless both kept their episodes
+    (evaluations older than the per-episode results lack them) and ran the same seeds."""
+    if "results" not in before or "results" not in after:
+        return None
+    a, b = ({r["seed"]: r["success"] for r in ev["results"]} for ev in (before, after))
+    if a.keys() != b.keys():
+        return None
+    gained, lost = sum(b[s] and not a[s] for s in a), sum(a[s] and not b[s] for s in a)
+    return {"gained": gained, "lost": lost, "p": sign_test(gained, lost)}
+
+
+def _against_round_0(path: Path, ev: dict) -> dict | None:
+    start = load_evaluation(round_checkpoint(path, 0), seed=ev["seed"], episodes=ev["episodes"])
+    return None if start is None else paired(start, ev)
+
+
 def round_report(path: Path) -> list[dict]:
-    """One row per round: its intervention metrics, and the autonomous evaluation of its checkpoint."""
+    """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint, and from
+    round 1 on that evaluation paired with round 0's on the same seeds (`vs_round_0`)."""
     ds = Dataset.open(path)
     rows = []
     for n in ds.rounds():
@@ -58,7 +85,7 @@ def round_report(path: Path) -> list[dict]:
                **intervention_summary(ds.episode_table(n), ds.schema.fps)}
         ckpt = round_checkpoint(path, n)
         row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, autonomous_progress=None,
-                   eval_episodes=None, eval_seed=None, train_steps=None, train_seconds=None)
+                   eval_episodes=None, eval_seed=None, train_steps=None, train_seconds=None, vs_round_0=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -69,6 +96,8 @@ def round_report(path: Path) -> list[dict]:
                 row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
                            eval_episodes=ev["episodes"], eval_seed=ev["seed"])
+                if n > 0:
+                    row["vs_round_0"] = _against_round_0(path, ev)
         rows.append(row)
     return rows
 
@@ -88,7 +117,8 @@ def baseline_report(path: Path, rows: list[dict]) -> dict | None:
     return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
             "autonomous_success": ev["success_rate"], "autonomous_progress": ev.get("mean_progress"),
-            "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"]}
+            "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
+            "vs_round_0": _against_round_0(path, ev)}
 
 
 def table_rows(rows: list[dict], baseline: dict | None) -> list[dict]:
@@ -157,6 +187,13 @@ def cell(row: dict, key: str, fmt: str) -> str:
     return "–" if value is None else fmt.format(value)
 
 
+def paired_lines(rows: list[dict]) -> list[str]:
+    """The paired comparisons with round 0 in words, one line per row (round or baseline) that has one."""
+    return [f"{'BC baseline' if r['round'] == 'BC' else 'round ' + str(r['round'])}: "
+            f"{r['vs_round_0']['gained']} seeds gained, {r['vs_round_0']['lost']} lost "
+            f"(sign test p {r['vs_round_0']['p']:.2g})" for r in rows if r.get("vs_round_0")]
+
+
 def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None = None) -> dict[str, Path]:
     """PNG plots and one self-contained HTML page (the plots inlined) in `out`."""
     out.mkdir(parents=True, exist_ok=True)
@@ -167,11 +204,14 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
     head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in COLUMNS)
     body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>"
                    for r in table_rows(rows, baseline))
+    pairs = paired_lines(table_rows(rows, baseline))
+    pairs = ("<p>Against round 0, seed by seed (gained: folded alone here, not by round 0):</p><ul>"
+             + "".join(f"<li>{html.escape(line)}</li>" for line in pairs) + "</ul>") if pairs else ""
     page = io.StringIO()
     page.write(f"<!doctype html><html><head><meta charset='utf-8'><title>hgdagger report: {html.escape(str(path))}"
                "</title><style>body{font:14px sans-serif;margin:24px}table{border-collapse:collapse}"
                "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}img{max-width:48%;margin:8px}</style>"
-               f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{images}"
+               f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{pairs}{images}"
                "<p>Round n's intervention figures are its episodes, collected with the round n-1 checkpoint; "
                "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n)."
                + (" The BC row is the baseline: round 0 and more expert demonstrations up to as many expert-labelled "

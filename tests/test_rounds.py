@@ -88,6 +88,16 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
     assert ["BC", str(bc["episodes"]), str(bc["frames"]), "–"] in [cells[:4] for cells in printed], narrow.stdout
+    # Every later round and the baseline paired with round 0 on the same held-out seed, printed and on the page.
+    start = json.loads((cwd / "checkpoints" / "exp" / "round_000" / "evaluations.json").read_text())[-1]["results"]
+    for who, row in [*((f"round {r['round']}", r) for r in rows[1:]), ("BC baseline", bc)]:
+        alone = json.loads((cwd / row["checkpoint"] / "evaluations.json").read_text())[-1]["results"]
+        gained = sum(b["success"] and not a["success"] for a, b in zip(start, alone, strict=True))
+        lost = sum(a["success"] and not b["success"] for a, b in zip(start, alone, strict=True))
+        assert (row["vs_round_0"]["gained"], row["vs_round_0"]["lost"]) == (gained, lost), who
+        line = f"{who}: {gained} seeds gained, {lost} lost (sign test p {row['vs_round_0']['p']:.2g})"
+        assert line in narrow.stdout and line in page
+    assert rows[0]["vs_round_0"] is None
 
     # Each round's phases were timed, and what the simulated operator did is kept beside them.
     phases = json.loads((cwd / "reports" / "exp" / "phases.json").read_text())
@@ -106,6 +116,20 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
     assert seeds == {0: [0, 1], 1: [10_000], 2: [20_000]}
+
+
+def test_a_sign_test_weighs_the_seeds_one_evaluation_folds_and_the_other_does_not():
+    from hgdagger.report import paired, sign_test
+
+    def run(folded, seeds=range(6000, 6020)):
+        return {"results": [{"seed": s, "success": s in folded} for s in seeds]}
+
+    # Binomial(n, 1/2), two-sided: 5 gained and 1 lost is as uneven as 1 and 5, 2 (1 + 6) / 64.
+    assert paired(run({6000, 6001}), run({6001, 6002, 6003, 6004, 6005, 6006})) == \
+        {"gained": 5, "lost": 1, "p": 14 / 64}
+    assert sign_test(5, 0) == sign_test(0, 5) == 2 / 32 and sign_test(0, 0) == sign_test(4, 4) == 1.0
+    assert paired(run({6000}), run({6000}, seeds=range(6000, 6010))) is None  # not the same seeds
+    assert paired({"success_rate": 0.3}, run({6000})) is None  # an evaluation without its episodes
 
 
 def test_an_experiment_refuses_held_out_seeds_it_trains_on_and_writes_nothing(experiment):
