@@ -394,7 +394,16 @@ def report(
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-round figures as JSON.")] = False,
 ) -> None:
     """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
-    from hgdagger.report import COLUMNS, baseline_report, cell, paired_lines, round_report, table_rows, write_report
+    from hgdagger.report import (
+        COLUMNS,
+        PAIRED_TITLE,
+        baseline_report,
+        cell,
+        paired_lines,
+        round_report,
+        table_rows,
+        write_report,
+    )
     from hgdagger.rounds import report_root
 
     path = dataset_path(dataset)
@@ -411,7 +420,8 @@ def report(
 
         # Figures are never cut short: each column is at least as wide as its widest value, and as its
         # longest title word where the terminal has the room; titles wrap instead.
-        cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in table_rows(r["rounds"], r["bc_baseline"])]
+        shown = table_rows(r["rounds"], r["bc_baseline"])
+        cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in shown]
         values = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]
         words = [max(v, *(len(w) for w in title.split())) for v, (_, title, _) in zip(values, COLUMNS, strict=True)]
         console = Console()
@@ -422,9 +432,9 @@ def report(
         for c in cells:
             table.add_row(*c)
         console.print(table)
-        pairs = paired_lines(table_rows(r["rounds"], r["bc_baseline"]))
+        pairs = paired_lines(shown)
         if pairs:
-            print("against round 0, seed by seed (gained: folded alone here, not by round 0):")
+            print(PAIRED_TITLE)
             print("\n".join(f"  {line}" for line in pairs))
         print(f"plots and page: {r['files']['html']}")
 

@@ -43,7 +43,7 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
     summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
             "takeover_reasons": dict(Counter(r for e in driven for r in e["takeovers"])),
-            "given_up": sum(e["given_up"] for e in driven), "episodes": driven, "round_totals": summary}
+            "given_up": sum(e["given_up"] for e in driven), "per_episode": driven, "round_totals": summary}
 
 
 def drive(session: Session, operator: ScriptedOperator, episodes: int,

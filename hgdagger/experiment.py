@@ -221,7 +221,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             if done < cfg.episodes_per_round:  # seeds from collection_seed(r), after those already run
                 with log.timed(r, "collect"):
                     got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
-                log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "episodes")})
+                log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "per_episode")})
         out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
         if finished(out):
             _say_if_trained_otherwise(out, r, _training_options(cfg, steps, chain_round=r), say)

@@ -69,8 +69,13 @@ def paired(before: dict, after: dict) -> dict | None:
     return {"gained": gained, "lost": lost, "p": sign_test(gained, lost)}
 
 
+# What two evaluations must share to be compared episode by episode (older records lack some: not compared).
+SAME_CONDITIONS = ("seed", "episodes", "task", "image_size", "time_limit", "commit")
+PAIRED_TITLE = "against round 0, seed by seed (gained: folded alone here, not by round 0):"
+
+
 def _against_round_0(path: Path, ev: dict) -> dict | None:
-    start = load_evaluation(round_checkpoint(path, 0), seed=ev["seed"], episodes=ev["episodes"])
+    start = load_evaluation(round_checkpoint(path, 0), **{k: ev[k] for k in SAME_CONDITIONS if k in ev})
     return None if start is None else paired(start, ev)
 
 
@@ -202,11 +207,11 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
         f'<img alt="{name}" src="data:image/png;base64,{base64.b64encode(p.read_bytes()).decode()}">'
         for name, p in files.items())
     head = "".join(f"<th>{html.escape(title)}</th>" for _, title, _ in COLUMNS)
-    body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>"
-                   for r in table_rows(rows, baseline))
-    pairs = paired_lines(table_rows(rows, baseline))
-    pairs = ("<p>Against round 0, seed by seed (gained: folded alone here, not by round 0):</p><ul>"
-             + "".join(f"<li>{html.escape(line)}</li>" for line in pairs) + "</ul>") if pairs else ""
+    shown = table_rows(rows, baseline)
+    body = "".join("<tr>" + "".join(f"<td>{cell(r, k, f)}</td>" for k, _, f in COLUMNS) + "</tr>" for r in shown)
+    pairs = paired_lines(shown)
+    pairs = (f"<p>{html.escape(PAIRED_TITLE)}</p><ul>" + "".join(f"<li>{html.escape(line)}</li>" for line in pairs)
+             + "</ul>") if pairs else ""
     page = io.StringIO()
     page.write(f"<!doctype html><html><head><meta charset='utf-8'><title>hgdagger report: {html.escape(str(path))}"
                "</title><style>body{font:14px sans-serif;margin:24px}table{border-collapse:collapse}"

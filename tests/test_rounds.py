@@ -89,9 +89,13 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
     assert ["BC", str(bc["episodes"]), str(bc["frames"]), "–"] in [cells[:4] for cells in printed], narrow.stdout
     # Every later round and the baseline paired with round 0 on the same held-out seed, printed and on the page.
-    start = json.loads((cwd / "checkpoints" / "exp" / "round_000" / "evaluations.json").read_text())[-1]["results"]
+    def held_out(checkpoint) -> list[dict]:  # the experiment's evaluation (later tests add others)
+        kept = json.loads((cwd / checkpoint / "evaluations.json").read_text())
+        return next(e for e in kept if e["seed"] == 5000)["results"]
+
+    start = held_out(rows[0]["checkpoint"])
     for who, row in [*((f"round {r['round']}", r) for r in rows[1:]), ("BC baseline", bc)]:
-        alone = json.loads((cwd / row["checkpoint"] / "evaluations.json").read_text())[-1]["results"]
+        alone = held_out(row["checkpoint"])
         gained = sum(b["success"] and not a["success"] for a, b in zip(start, alone, strict=True))
         lost = sum(a["success"] and not b["success"] for a, b in zip(start, alone, strict=True))
         assert (row["vs_round_0"]["gained"], row["vs_round_0"]["lost"]) == (gained, lost), who
@@ -108,7 +112,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         table = Dataset.open(cwd / "exp").episode_table(r)
         assert sum(phases[str(r)]["takeover_reasons"].values()) == table["takeovers"].sum()
         assert 0 <= phases[str(r)]["given_up"] <= len(table["steps"])
-        episodes = phases[str(r)]["episodes"]  # and episode by episode, in the table's order
+        episodes = phases[str(r)]["per_episode"]  # and episode by episode, in the table's order
         assert [(e["seed"], len(e["takeovers"]), e["success"]) for e in episodes] == list(
             zip(table["seed"].tolist(), table["takeovers"].tolist(), table["success"].tolist(), strict=True))
         assert sum(e["given_up"] for e in episodes) == phases[str(r)]["given_up"]

@@ -129,8 +129,8 @@ def test_collect_writes_a_round_whose_episode_log_gives_the_intervention_rate(tm
     table = Dataset.open(path).episode_table(1)
     totals = out["round_totals"]
     assert totals["episodes"] == 2 and sum(out["takeover_reasons"].values()) == int(table["takeovers"].sum()) > 0
-    assert [(e["seed"], len(e["takeovers"])) for e in out["episodes"]] == list(
-        zip(table["seed"].tolist(), table["takeovers"].tolist(), strict=True))  # each takeover's reason, per episode
+    assert [(e["seed"], len(e["takeovers"])) for e in out["per_episode"]] == list(
+        zip(table["seed"].tolist(), table["takeovers"].tolist(), strict=True))  # a reason for each takeover
     assert totals["intervention_rate"] == pytest.approx(table["human_steps"].sum() / table["steps"].sum())
     assert Dataset.open(path).info(1).frames == totals["human_steps"] > 0
     # Without --seed, round n's seeds start at 10,000 n and go on after the episodes the round holds.
