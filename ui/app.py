@@ -105,15 +105,23 @@ class OperatorApp:
         controls = ClientControls(client, self.commands, self.where, self.session.instruction,
                                   close_round=lambda s: self.close_round_and_train())
         self.controls[client.client_id] = controls
-        operator = self.roles.connect(client.client_id)
-        self.commands.put(lambda s: controls.set_operator(operator, self.operator.poses(self.scene)))
+        self._set_role(client.client_id, self.roles.connect(client.client_id))
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.controls.pop(client.client_id, None)
         promoted = self.roles.disconnect(client.client_id)
-        if promoted is not None and promoted in self.controls:
-            controls = self.controls[promoted]
-            self.commands.put(lambda s: controls.set_operator(True, self.operator.poses(self.scene)))
+        if promoted is not None:
+            self._set_role(promoted, True)
+
+    def _set_role(self, client_id: int, operator: bool) -> None:
+        """Show a client its role, on the loop thread; skipped for a client that has left by then (e.g. the
+        watcher promoted when the operator's browser closed, closing a moment later itself)."""
+        def show(session: Session) -> None:
+            controls = self.controls.get(client_id)
+            if controls is not None:
+                controls.set_operator(operator, self.operator.poses(self.scene))
+
+        self.commands.put(show)
 
     def step(self, render: bool, mirror: bool = True) -> None:
         """Run the queued commands, one tick, the camera feeds when `render`, the 3D mirror when `mirror`."""

@@ -1,6 +1,7 @@
 """The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds,
-Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches,
-the dataset holds exactly the gated frames, and Close round & train switches to the policy trained on them.
+Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches
+(and is promoted when the operator leaves), the dataset holds exactly the gated frames, and Close round & train
+switches to the policy trained on them.
 HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
 
 import os
@@ -148,6 +149,11 @@ def test_operator_ui_end_to_end(app, tmp_path):
         wait_for(lambda: app.session.round == 2, 180, "the new policy")
         assert app.session.policy.name.endswith("round_001")
         page.wait_for_selector("text=round 1 trained", timeout=10_000)
+
+        # The operator's browser closes: the watcher is promoted and may take over.
+        page.close()
+        take_over = watcher.get_by_role("button", name="Take over (T)")
+        wait_for(take_over.is_enabled, 10, "the watcher's promotion")
         browser.close()
 
     app.shutdown()  # closing the app commits the round
