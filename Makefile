@@ -22,9 +22,10 @@ serve: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check hgdagger policy ui tests
 
+# Two workers (fewer on a one-core machine), each taking whole files so a module's fixtures are built once.
 # pytest exits 5 when it collects no tests; make treats that like any failure.
 test: lint
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest --numprocesses=auto --maxprocesses=2 --dist loadfile $(PYTEST_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -113,6 +113,7 @@ def demos(
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
+    time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     rerun: Annotated[Path | None, typer.Option(help="Also write one rerun .rrd per episode into this folder.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -124,7 +125,7 @@ def demos(
 
     get_task(task)
     h, w = _image_size(image_size)
-    config = SceneConfig(task=task, image_height=h, image_width=w)
+    config = SceneConfig(task=task, image_height=h, image_width=w, time_limit=time_limit)
     path = dataset_path(dataset)
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"demos -> {path}", total=episodes)

@@ -74,14 +74,20 @@ SAME_CONDITIONS = ("seed", "episodes", "task", "image_size", "time_limit", "comm
 PAIRED_TITLE = "against round 0, seed by seed (gained: folded alone here, not by round 0):"
 
 
+def same_conditions(ev: dict) -> dict:
+    """The fields another evaluation must equal to be compared with `ev`."""
+    return {k: ev[k] for k in SAME_CONDITIONS if k in ev}
+
+
 def _against_round_0(path: Path, ev: dict) -> dict | None:
-    start = load_evaluation(round_checkpoint(path, 0), **{k: ev[k] for k in SAME_CONDITIONS if k in ev})
+    start = load_evaluation(round_checkpoint(path, 0), **same_conditions(ev))
     return None if start is None else paired(start, ev)
 
 
 def round_report(path: Path) -> list[dict]:
-    """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint, and from
-    round 1 on that evaluation paired with round 0's on the same seeds (`vs_round_0`)."""
+    """One row per round: its intervention metrics, the newest autonomous evaluation of its checkpoint on
+    seeds it did not train on, and from round 1 on that evaluation paired with round 0's on the same seeds
+    (`vs_round_0`)."""
     ds = Dataset.open(path)
     rows = []
     for n in ds.rounds():
@@ -96,7 +102,7 @@ def round_report(path: Path) -> list[dict]:
             if (ckpt / "lineage.json").exists():
                 lineage = read_json(ckpt / "lineage.json", "checkpoint lineage")
                 row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
-            ev = load_evaluation(ckpt)
+            ev = load_evaluation(ckpt, held_out=True)
             if ev is not None:
                 row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
@@ -108,14 +114,16 @@ def round_report(path: Path) -> list[dict]:
 
 
 def baseline_report(path: Path, rows: list[dict]) -> dict | None:
-    """The BC baseline's checkpoint evaluated on the seeds of the chain's last evaluated round, or None when
-    there is no baseline or no evaluation of it that compares (other seeds or episode count)."""
+    """The BC baseline's checkpoint evaluated under the conditions of the chain's last evaluated round (seeds,
+    episodes, task, image size, time limit, committed prefix), or None when there is no baseline or no
+    evaluation of it that compares."""
     evaluated = [r for r in rows if r["eval_seed"] is not None]
     bc = baseline_dataset(path)
     ckpt = round_checkpoint(bc, 0)
     if not evaluated or not (bc / "dataset.json").exists() or not (ckpt / "lineage.json").exists():
         return None
-    ev = load_evaluation(ckpt, seed=evaluated[-1]["eval_seed"], episodes=evaluated[-1]["eval_episodes"])
+    last = load_evaluation(Path(evaluated[-1]["checkpoint"]), held_out=True)
+    ev = load_evaluation(ckpt, held_out=True, **same_conditions(last))
     if ev is None:
         return None
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
@@ -123,7 +131,7 @@ def baseline_report(path: Path, rows: list[dict]) -> dict | None:
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
             "autonomous_success": ev["success_rate"], "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
-            "vs_round_0": _against_round_0(path, ev)}
+            "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev)}
 
 
 def table_rows(rows: list[dict], baseline: dict | None) -> list[dict]:

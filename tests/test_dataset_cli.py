@@ -130,9 +130,11 @@ def test_sealed_round_refuses_more_demos(demos, tmp_path):
 def test_demos_write_one_rerun_recording_per_episode_with_every_step(tmp_path):
     import rerun.dataframe as rd
 
+    # Cut at 2 s, before the expert can fold: the episode is kept, failed, at 100 steps of 50 Hz.
     r = hgdagger("demos", "--episodes", "1", "--dataset", str(tmp_path / "ds"), "--seed", "5001",
-                 "--image-size", "48x64", "--rerun", str(tmp_path / "rrd"), "--json")
+                 "--image-size", "48x64", "--time-limit", "2", "--rerun", str(tmp_path / "rrd"), "--json")
     assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["frames"] == 100 and json.loads(r.stdout)["success_rate"] == 0
     files = sorted((tmp_path / "rrd").glob("*.rrd"))
     assert [f.name for f in files] == ["round_000_episode_00000.rrd"]
     recording = rd.load_recording(str(files[0]))

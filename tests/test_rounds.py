@@ -245,3 +245,15 @@ def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 5
     assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr
+
+
+def test_the_report_shows_held_out_evaluations_under_the_same_conditions(experiment):
+    cwd, result = experiment
+    # Newer evaluations that do not compare: round 2 on seeds it trained on (the test above), the baseline
+    # on the held-out seeds but with a shorter time limit. The report keeps showing the experiment's own.
+    r = hgdagger("eval", "--policy", "checkpoints/exp-bc/round_000", "--episodes", "1", "--seed", "5000",
+                 "--image-size", "48x64", "--time-limit", "4", cwd=cwd)
+    assert r.returncode == 0, r.stderr
+    report = json.loads(hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd).stdout)
+    assert report["rounds"] == result["rounds"] and report["rounds"][2]["eval_seed"] == 5000
+    assert report["bc_baseline"] == result["bc_baseline"] and report["bc_baseline"]["eval_time_limit"] == 5
