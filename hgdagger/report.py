@@ -49,6 +49,18 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
     }
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % with the default z): unlike p ± z·se it stays
+    inside [0, 1] and is not empty at 0/n or n/n."""
+    p, z2 = successes / n, z * z
+    centre, half = p + z2 / (2 * n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z2 / n)), min(1.0, (centre + half) / (1 + z2 / n))
+
+
+def _success_interval(ev: dict) -> list[float]:
+    return list(wilson_interval(round(ev["success_rate"] * ev["episodes"]), ev["episodes"]))
+
+
 def sign_test(gained: int, lost: int) -> float:
     """Two-sided exact sign test of a split of discordant pairs: the chance of one at least this uneven if
     either side were as likely (1.0 with no discordant pair)."""
@@ -95,8 +107,9 @@ def round_report(path: Path) -> list[dict]:
         row = {"round": n, "status": info.status, "frames": info.frames, "collected_with": info.policy,
                **intervention_summary(ds.episode_table(n), ds.schema.fps)}
         ckpt = round_checkpoint(path, n)
-        row.update(checkpoint=None, autonomous_success=None, completion_time_s=None, autonomous_progress=None,
-                   eval_episodes=None, eval_seed=None, train_steps=None, train_seconds=None, vs_round_0=None)
+        row.update(checkpoint=None, autonomous_success=None, autonomous_ci=None, completion_time_s=None,
+                   autonomous_progress=None, eval_episodes=None, eval_seed=None, train_steps=None,
+                   train_seconds=None, vs_round_0=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -104,7 +117,8 @@ def round_report(path: Path) -> list[dict]:
                 row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
             ev = load_evaluation(ckpt, held_out=True)
             if ev is not None:
-                row.update(autonomous_success=ev["success_rate"], completion_time_s=ev["mean_completion_time"],
+                row.update(autonomous_success=ev["success_rate"], autonomous_ci=_success_interval(ev),
+                           completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
                            eval_episodes=ev["episodes"], eval_seed=ev["seed"])
                 if n > 0:
@@ -129,7 +143,8 @@ def baseline_report(path: Path, rows: list[dict]) -> dict | None:
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
     return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
-            "autonomous_success": ev["success_rate"], "autonomous_progress": ev.get("mean_progress"),
+            "autonomous_success": ev["success_rate"], "autonomous_ci": _success_interval(ev),
+            "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
             "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev)}
 
@@ -167,14 +182,17 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     plt.close(fig)
     evaluated = [r for r in rows if r["autonomous_success"] is not None]
     fig, ax = plt.subplots(figsize=(4.6, 3.4))
-    ax.plot([r["round"] for r in evaluated], [100 * r["autonomous_success"] for r in evaluated], "o-", color="#2e7d32",
-            label="success")
+    success = np.array([100 * r["autonomous_success"] for r in evaluated])
+    interval = np.array([[100 * v for v in r["autonomous_ci"]] for r in evaluated]).reshape(-1, 2)
+    ax.errorbar([r["round"] for r in evaluated], success, yerr=np.abs(interval.T - success), fmt="o-",
+                color="#2e7d32", capsize=3, label="success (95 % interval)")
     progressed = [r for r in evaluated if r["autonomous_progress"] is not None]
     ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
             color="#558b2f", label="mean fold progress")
     if baseline is not None:
         ax.axhline(100 * baseline["autonomous_success"], color="#455a64", linestyle=":",
                    label=f"BC baseline success ({baseline['frames']:,} frames)")
+        ax.axhspan(*(100 * v for v in baseline["autonomous_ci"]), color="#455a64", alpha=0.12, linewidth=0)
     ax.set(xlabel="checkpoint of round", ylabel="%", ylim=(-5, 105), title="policy alone")
     ax.set_xticks([r["round"] for r in evaluated])
     ax.legend(fontsize=8)
@@ -226,7 +244,8 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
                "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}img{max-width:48%;margin:8px}</style>"
                f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{pairs}{images}"
                "<p>Round n's intervention figures are its episodes, collected with the round n-1 checkpoint; "
-               "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n)."
+               "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n), drawn "
+               "with its 95 % Wilson interval."
                + (" The BC row is the baseline: round 0 and more expert demonstrations up to as many expert-labelled "
                   "frames as the rounds, trained from round 0's checkpoint, evaluated on the same seeds."
                   if baseline else "") + "</p></body></html>")

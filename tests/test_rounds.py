@@ -58,6 +58,8 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 5.0 or row["autonomous_success"] > 0  # failures count as the limit
+        low, high = row["autonomous_ci"]  # one evaluation episode: the interval is wide
+        assert 0 <= low <= row["autonomous_success"] <= high <= 1 and high - low > 0.5
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
     hashes = {str(n): manifest["rounds"][str(n)]["hash"] for n in range(3)}
     lineage = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "lineage.json").read_text())
@@ -120,6 +122,15 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     # Round r collects from seed 10,000 r, clear of the held-out seeds (5000-9999) and the demonstrations.
     seeds = {n: Dataset.open(cwd / "exp").episode_table(n)["seed"].tolist() for n in range(3)}
     assert seeds == {0: [0, 1], 1: [10_000], 2: [20_000]}
+
+
+def test_a_success_rate_comes_with_its_wilson_interval():
+    from hgdagger.report import wilson_interval
+
+    # 8 of 20: 21.9-61.3 % (the Wilson score interval's textbook value); never outside [0, 1], never empty.
+    assert wilson_interval(8, 20) == pytest.approx((0.2188, 0.6134), abs=1e-4)
+    assert wilson_interval(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
+    assert wilson_interval(20, 20) == pytest.approx((0.8389, 1.0), abs=1e-4)
 
 
 def test_a_sign_test_weighs_the_seeds_one_evaluation_folds_and_the_other_does_not():
