@@ -92,7 +92,11 @@ def eval_(
               "outside them (demonstrations from 0, round n from 10,000 n).", file=sys.stderr)
 
     def render(r: dict) -> None:
-        print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes, "
+        from hgdagger.report import wilson_interval
+
+        low, high = wilson_interval(round(r["success_rate"] * r["episodes"]), r["episodes"])
+        print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes "
+              f"(95 % interval {low:.0%}-{high:.0%}), "
               f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s), "
               f"mean fold progress {r['mean_progress']:.2f}")
 

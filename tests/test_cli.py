@@ -32,6 +32,9 @@ def test_eval_with_a_shorter_time_limit_ends_episodes_there_and_counts_failures_
     out = json.loads(r.stdout)
     assert out["time_limit"] == 1.5 and out["success_rate"] == 0 and out["mean_completion_time"] == 1.5
     assert out["results"][0]["steps"] == 75  # 1.5 s at 50 Hz
+    # In words, the success comes with its 95 % (Wilson) interval: one episode says little.
+    r = hgdagger("eval", "--policy", "expert", "--episodes", "1", "--seed", "5000", "--time-limit", "1.5")
+    assert "success 0% of 1 episodes (95 % interval 0%-79%), mean completion time 1.50 s" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize(
