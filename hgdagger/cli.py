@@ -423,17 +423,20 @@ def report(
         from rich.console import Console
         from rich.table import Table
 
-        # Figures are never cut short: each column is at least as wide as its widest value, and as its
-        # longest title word where the terminal has the room; titles wrap instead.
+        # Figures are never cut short: each column is as wide as its widest value, and widened towards its
+        # longest title word a character at a time, column by column, while the terminal has room; titles wrap.
         shown = table_rows(r["rounds"], r["bc_baseline"])
         cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in shown]
-        values = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]
-        words = [max(v, *(len(w) for w in title.split())) for v, (_, title, _) in zip(values, COLUMNS, strict=True)]
+        widths = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]
+        words = [max(v, *(len(w) for w in title.split())) for v, (_, title, _) in zip(widths, COLUMNS, strict=True)]
         console = Console()
-        widths = words if sum(words) + len(words) <= console.width else values
+        room = console.width - len(COLUMNS) - 1 - sum(widths)  # a space between columns and at each edge
+        while room > 0 and widths != words:
+            for i in (i for i in range(len(COLUMNS)) if widths[i] < words[i] and room > 0):
+                widths[i], room = widths[i] + 1, room - 1
         table = Table(title=f"{r['dataset']}: DAgger rounds", box=box.SIMPLE_HEAD, padding=(0, 0))
         for width, (_, title, _) in zip(widths, COLUMNS, strict=True):
-            table.add_column(title, justify="right", min_width=width, overflow="fold")
+            table.add_column(title, justify="right", width=width, overflow="fold")
         for c in cells:
             table.add_row(*c)
         console.print(table)

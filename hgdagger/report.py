@@ -57,8 +57,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, (centre - half) / (1 + z2 / n)), min(1.0, (centre + half) / (1 + z2 / n))
 
 
-def _success_interval(ev: dict) -> list[float]:
-    return list(wilson_interval(round(ev["success_rate"] * ev["episodes"]), ev["episodes"]))
+def _success_alone(ev: dict) -> dict:
+    """An evaluation's success alone: the rate, the episodes it folded, and the rate's 95 % interval."""
+    folded = round(ev["success_rate"] * ev["episodes"])
+    return {"autonomous_success": ev["success_rate"], "autonomous_folded": folded,
+            "autonomous_ci": list(wilson_interval(folded, ev["episodes"]))}
 
 
 def sign_test(gained: int, lost: int) -> float:
@@ -107,9 +110,9 @@ def round_report(path: Path) -> list[dict]:
         row = {"round": n, "status": info.status, "frames": info.frames, "collected_with": info.policy,
                **intervention_summary(ds.episode_table(n), ds.schema.fps)}
         ckpt = round_checkpoint(path, n)
-        row.update(checkpoint=None, autonomous_success=None, autonomous_ci=None, completion_time_s=None,
-                   autonomous_progress=None, eval_episodes=None, eval_seed=None, train_steps=None,
-                   train_seconds=None, vs_round_0=None)
+        row.update(checkpoint=None, autonomous_success=None, autonomous_folded=None, autonomous_ci=None,
+                   completion_time_s=None, autonomous_progress=None, eval_episodes=None, eval_seed=None,
+                   train_steps=None, train_seconds=None, vs_round_0=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -117,8 +120,7 @@ def round_report(path: Path) -> list[dict]:
                 row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
             ev = load_evaluation(ckpt, held_out=True)
             if ev is not None:
-                row.update(autonomous_success=ev["success_rate"], autonomous_ci=_success_interval(ev),
-                           completion_time_s=ev["mean_completion_time"],
+                row.update(**_success_alone(ev), completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
                            eval_episodes=ev["episodes"], eval_seed=ev["seed"])
                 if n > 0:
@@ -143,8 +145,7 @@ def baseline_report(path: Path, rows: list[dict]) -> dict | None:
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
     return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
-            "autonomous_success": ev["success_rate"], "autonomous_ci": _success_interval(ev),
-            "autonomous_progress": ev.get("mean_progress"),
+            **_success_alone(ev), "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
             "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev)}
 
@@ -208,14 +209,16 @@ COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", 
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
            ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"), ("rescued", "rescued", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
-           ("autonomous_success", "autonomous success", "{:.0%}"), ("autonomous_progress", "fold progress", "{:.2f}"),
+           ("autonomous_success", "autonomous success", "{:.0%} ({autonomous_folded}/{eval_episodes})"),
+           ("autonomous_progress", "fold progress", "{:.2f}"),
            ("completion_time_s", "completion (s)", "{:.1f}"),
            ("train_seconds", "train (s)", "{:.0f}")]
 
 
 def cell(row: dict, key: str, fmt: str) -> str:
+    """One figure of the table (a format may name other fields of its row)."""
     value = row[key]
-    return "–" if value is None else fmt.format(value)
+    return "–" if value is None else fmt.format(value, **row)
 
 
 def paired_lines(rows: list[dict]) -> list[str]:

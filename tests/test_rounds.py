@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from hgdagger.report import COLUMNS, cell, table_rows
 from hgdagger.store import Dataset
 
 
@@ -58,6 +59,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 5.0 or row["autonomous_success"] > 0  # failures count as the limit
+        assert row["autonomous_folded"] == round(row["autonomous_success"] * row["eval_episodes"])
         low, high = row["autonomous_ci"]  # one evaluation episode: the interval is wide
         assert 0 <= low <= row["autonomous_success"] <= high <= 1 and high - low > 0.5
     manifest = json.loads((cwd / "exp" / "manifest.json").read_text())
@@ -89,7 +91,11 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     for row in rows:
         lead = [str(row["round"]), str(row["episodes"]), str(row["frames"]), f"{row['intervention_rate']:.1%}"]
         assert lead in [cells[:4] for cells in printed], (lead, narrow.stdout)
+        alone = f"({row['autonomous_folded']}/{row['eval_episodes']})"  # success alone: of how many episodes
+        assert alone in next(cells for cells in printed if cells[:4] == lead), narrow.stdout
     assert ["BC", str(bc["episodes"]), str(bc["frames"]), "–"] in [cells[:4] for cells in printed], narrow.stdout
+    for row in table_rows(rows, bc):  # and every figure of each row, whole and in order, to the last column
+        assert " ".join(cell(row, k, f) for k, _, f in COLUMNS).split() in printed, (row["round"], narrow.stdout)
     # Every later round and the baseline paired with round 0 on the same held-out seed, printed and on the page.
     def held_out(checkpoint) -> list[dict]:  # the experiment's evaluation (later tests add others)
         kept = json.loads((cwd / checkpoint / "evaluations.json").read_text())
