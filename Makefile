@@ -4,6 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 PYTEST_ARGS ?=
+PYTEST_WORKERS ?= 2
 
 .PHONY: serve test lint install clean-venv
 
@@ -22,10 +23,11 @@ serve: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check hgdagger policy ui tests
 
-# Two workers (fewer on a one-core machine), each taking whole files so a module's fixtures are built once.
+# Two pytest workers (PYTEST_WORKERS=0: none, for --pdb), each taking whole files so a module's fixtures are
+# built once, and one torch thread per process so they do not fight over the cores (suite 350 s, not 420).
 # pytest exits 5 when it collects no tests; make treats that like any failure.
 test: lint
-	$(BIN)/python -m pytest --numprocesses=auto --maxprocesses=2 --dist loadfile $(PYTEST_ARGS)
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest --numprocesses=$(PYTEST_WORKERS) --dist loadfile $(PYTEST_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -92,11 +92,12 @@ def eval_(
               "outside them (demonstrations from 0, round n from 10,000 n).", file=sys.stderr)
 
     def render(r: dict) -> None:
-        from hgdagger.report import wilson_interval
+        from hgdagger.stats import wilson_interval
 
-        low, high = wilson_interval(round(r["success_rate"] * r["episodes"]), r["episodes"])
-        print(f"{policy} on {task}: success {r['success_rate']:.0%} of {r['episodes']} episodes "
-              f"(95 % interval {low:.0%}-{high:.0%}), "
+        folded = sum(e["success"] for e in r["results"])
+        low, high = wilson_interval(folded, r["episodes"])
+        print(f"{policy} on {task}: success {r['success_rate']:.0%} ({folded} of {r['episodes']} episodes, "
+              f"95 % interval {low:.0%}-{high:.0%}), "
               f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s), "
               f"mean fold progress {r['mean_progress']:.2f}")
 
@@ -423,8 +424,9 @@ def report(
         from rich.console import Console
         from rich.table import Table
 
-        # Figures are never cut short: each column is as wide as its widest value, and widened towards its
-        # longest title word a character at a time, column by column, while the terminal has room; titles wrap.
+        # Figures are not cut short while the terminal is as wide as they are: each column is as wide as its
+        # widest value, widened towards its longest title word a character at a time, column by column, while
+        # the terminal has room; titles wrap.
         shown = table_rows(r["rounds"], r["bc_baseline"])
         cells = [[cell(row, k, f) for k, _, f in COLUMNS] for row in shown]
         widths = [max((len(c[i]) for c in cells), default=1) for i in range(len(COLUMNS))]

@@ -3,7 +3,8 @@
 Round n's intervention metrics come from its episode table (episodes collected with the round n-1
 checkpoint); its autonomous figures from `hgdagger eval` of the round-n checkpoint (trained on rounds
 0..n). Round 0 holds the demonstrations (every step is the expert's). Where the chain has a behaviour-cloning
-baseline (`<D>-bc`, from `hgdagger experiment`) evaluated on the same seeds, it is shown beside the rounds.
+baseline (`<D>-bc`, from `hgdagger experiment`) evaluated under the last round's conditions (seeds, episodes,
+task, image size, time limit, committed prefix), it is shown beside the rounds.
 """
 
 from __future__ import annotations
@@ -11,12 +12,12 @@ from __future__ import annotations
 import base64
 import html
 import io
-import math
 from pathlib import Path
 
 import numpy as np
 
 from hgdagger.rounds import baseline_dataset, load_evaluation, round_checkpoint
+from hgdagger.stats import sign_test, wilson_interval
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json
 
@@ -49,26 +50,11 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
     }
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95 % with the default z): unlike p ± z·se it stays
-    inside [0, 1] and is not empty at 0/n or n/n."""
-    p, z2 = successes / n, z * z
-    centre, half = p + z2 / (2 * n), z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
-    return max(0.0, (centre - half) / (1 + z2 / n)), min(1.0, (centre + half) / (1 + z2 / n))
-
-
-def _success_alone(ev: dict) -> dict:
+def _autonomous_fields(ev: dict) -> dict:
     """An evaluation's success alone: the rate, the episodes it folded, and the rate's 95 % interval."""
     folded = round(ev["success_rate"] * ev["episodes"])
     return {"autonomous_success": ev["success_rate"], "autonomous_folded": folded,
             "autonomous_ci": list(wilson_interval(folded, ev["episodes"]))}
-
-
-def sign_test(gained: int, lost: int) -> float:
-    """Two-sided exact sign test of a split of discordant pairs: the chance of one at least this uneven if
-    either side were as likely (1.0 with no discordant pair)."""
-    n = gained + lost
-    return min(1.0, 2 * sum(math.comb(n, k) for k in range(min(gained, lost) + 1)) / 2 ** n) if n else 1.0
 
 
 def paired(before: dict, after: dict) -> dict | None:
@@ -89,13 +75,13 @@ SAME_CONDITIONS = ("seed", "episodes", "task", "image_size", "time_limit", "comm
 PAIRED_TITLE = "against round 0, seed by seed (gained: folded alone here, not by round 0):"
 
 
-def same_conditions(ev: dict) -> dict:
+def conditions_of(ev: dict) -> dict:
     """The fields another evaluation must equal to be compared with `ev`."""
     return {k: ev[k] for k in SAME_CONDITIONS if k in ev}
 
 
 def _against_round_0(path: Path, ev: dict) -> dict | None:
-    start = load_evaluation(round_checkpoint(path, 0), **same_conditions(ev))
+    start = load_evaluation(round_checkpoint(path, 0), **conditions_of(ev))
     return None if start is None else paired(start, ev)
 
 
@@ -112,7 +98,7 @@ def round_report(path: Path) -> list[dict]:
         ckpt = round_checkpoint(path, n)
         row.update(checkpoint=None, autonomous_success=None, autonomous_folded=None, autonomous_ci=None,
                    completion_time_s=None, autonomous_progress=None, eval_episodes=None, eval_seed=None,
-                   train_steps=None, train_seconds=None, vs_round_0=None)
+                   eval_time_limit=None, train_steps=None, train_seconds=None, vs_round_0=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
@@ -120,9 +106,9 @@ def round_report(path: Path) -> list[dict]:
                 row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
             ev = load_evaluation(ckpt, held_out=True)
             if ev is not None:
-                row.update(**_success_alone(ev), completion_time_s=ev["mean_completion_time"],
+                row.update(**_autonomous_fields(ev), completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
-                           eval_episodes=ev["episodes"], eval_seed=ev["seed"])
+                           eval_episodes=ev["episodes"], eval_seed=ev["seed"], eval_time_limit=ev.get("time_limit"))
                 if n > 0:
                     row["vs_round_0"] = _against_round_0(path, ev)
         rows.append(row)
@@ -139,13 +125,13 @@ def baseline_report(path: Path, rows: list[dict]) -> dict | None:
     if not evaluated or not (bc / "dataset.json").exists() or not (ckpt / "lineage.json").exists():
         return None
     last = load_evaluation(Path(evaluated[-1]["checkpoint"]), held_out=True)
-    ev = load_evaluation(ckpt, held_out=True, **same_conditions(last))
+    ev = load_evaluation(ckpt, held_out=True, **conditions_of(last))
     if ev is None:
         return None
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
     return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
-            **_success_alone(ev), "autonomous_progress": ev.get("mean_progress"),
+            **_autonomous_fields(ev), "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
             "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev)}
 
@@ -250,7 +236,8 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
                "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n), drawn "
                "with its 95 % Wilson interval."
                + (" The BC row is the baseline: round 0 and more expert demonstrations up to as many expert-labelled "
-                  "frames as the rounds, trained from round 0's checkpoint, evaluated on the same seeds."
+                  "frames as the rounds, trained from round 0's checkpoint, evaluated under the last round's "
+                  "conditions."
                   if baseline else "") + "</p></body></html>")
     files["html"] = out / "report.html"
     files["html"].write_text(page.getvalue())

@@ -102,7 +102,7 @@ def save_evaluation(checkpoint: Path, result: dict) -> None:
     write_json(path, [*kept, {**result, "evaluated": time.time()}])
 
 
-def load_evaluation(checkpoint: Path, held_out: bool = False, **match) -> dict | None:
+def load_evaluation(checkpoint: Path, *, held_out: bool = False, **match) -> dict | None:
     """The newest plain evaluation (no crumple, no perturbation) of a checkpoint whose fields equal `match`
     (e.g. seed=5000, episodes=20), or None; with `held_out`, only one on none of the seeds it trained on."""
     path = checkpoint / EVALUATIONS

@@ -34,7 +34,7 @@ def test_eval_with_a_shorter_time_limit_ends_episodes_there_and_counts_failures_
     assert out["results"][0]["steps"] == 75  # 1.5 s at 50 Hz
     # In words, the success comes with its 95 % (Wilson) interval: one episode says little.
     r = hgdagger("eval", "--policy", "expert", "--episodes", "1", "--seed", "5000", "--time-limit", "1.5")
-    assert "success 0% of 1 episodes (95 % interval 0%-79%), mean completion time 1.50 s" in r.stdout, r.stdout
+    assert "success 0% (0 of 1 episodes, 95 % interval 0%-79%), mean completion time 1.50 s" in r.stdout, r.stdout
 
 
 @pytest.mark.parametrize(

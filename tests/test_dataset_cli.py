@@ -135,6 +135,7 @@ def test_demos_write_one_rerun_recording_per_episode_with_every_step(tmp_path):
                  "--image-size", "48x64", "--time-limit", "2", "--rerun", str(tmp_path / "rrd"), "--json")
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["frames"] == 100 and json.loads(r.stdout)["success_rate"] == 0
+    assert Dataset.open(tmp_path / "ds").episode_table(0)["success"].tolist() == [False]
     files = sorted((tmp_path / "rrd").glob("*.rrd"))
     assert [f.name for f in files] == ["round_000_episode_00000.rrd"]
     recording = rd.load_recording(str(files[0]))

@@ -59,6 +59,7 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
         assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 5.0 or row["autonomous_success"] > 0  # failures count as the limit
+        assert row["eval_time_limit"] == 5
         assert row["autonomous_folded"] == round(row["autonomous_success"] * row["eval_episodes"])
         low, high = row["autonomous_ci"]  # one evaluation episode: the interval is wide
         assert 0 <= low <= row["autonomous_success"] <= high <= 1 and high - low > 0.5
@@ -131,16 +132,18 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
 
 
 def test_a_success_rate_comes_with_its_wilson_interval():
-    from hgdagger.report import wilson_interval
+    from hgdagger.stats import wilson_interval
 
     # 8 of 20: 21.9-61.3 % (the Wilson score interval's textbook value); never outside [0, 1], never empty.
     assert wilson_interval(8, 20) == pytest.approx((0.2188, 0.6134), abs=1e-4)
-    assert wilson_interval(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
-    assert wilson_interval(20, 20) == pytest.approx((0.8389, 1.0), abs=1e-4)
+    assert wilson_interval(0, 20) == (0.0, pytest.approx(0.1611, abs=1e-4))
+    assert wilson_interval(20, 20) == (pytest.approx(0.8389, abs=1e-4), 1.0)
+    assert wilson_interval(0, 0) == (0.0, 1.0)  # no episode: nothing is known
 
 
 def test_a_sign_test_weighs_the_seeds_one_evaluation_folds_and_the_other_does_not():
-    from hgdagger.report import paired, sign_test
+    from hgdagger.report import paired
+    from hgdagger.stats import sign_test
 
     def run(folded, seeds=range(6000, 6020)):
         return {"results": [{"seed": s, "success": s in folded} for s in seeds]}
@@ -250,7 +253,7 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
 
 
-def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment):
+def test_eval_warns_of_training_seeds_and_the_report_shows_only_held_out_comparable_evaluations(experiment):
     cwd, result = experiment
     # The experiment's own evaluations ran on held-out seeds.
     kept = json.loads((cwd / "checkpoints" / "exp" / "round_002" / "evaluations.json").read_text())
@@ -262,12 +265,8 @@ def test_eval_warns_when_its_seeds_are_ones_the_checkpoint_trained_on(experiment
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 5
     assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr
-
-
-def test_the_report_shows_held_out_evaluations_under_the_same_conditions(experiment):
-    cwd, result = experiment
-    # Newer evaluations that do not compare: round 2 on seeds it trained on (the test above), the baseline
-    # on the held-out seeds but with a shorter time limit. The report keeps showing the experiment's own.
+    # The baseline evaluated again on the held-out seeds, but with a shorter time limit. Neither newer
+    # evaluation compares, and the report keeps showing the experiment's own.
     r = hgdagger("eval", "--policy", "checkpoints/exp-bc/round_000", "--episodes", "1", "--seed", "5000",
                  "--image-size", "48x64", "--time-limit", "4", cwd=cwd)
     assert r.returncode == 0, r.stderr
