@@ -3,7 +3,7 @@
 Round n's intervention metrics come from its episode table (episodes collected with the round n-1
 checkpoint); its autonomous figures from `hgdagger eval` of the round-n checkpoint (trained on rounds
 0..n). Round 0 holds the demonstrations (every step is the expert's). Where the chain has a behaviour-cloning
-baseline (`<D>-bc`, from `hgdagger experiment`) evaluated under the last round's conditions (seeds, episodes,
+baseline (`<D>-bc`, from `hgdagger experiment`) evaluated under the rounds' conditions (seeds, episodes,
 task, image size, time limit, committed prefix), it is shown beside the rounds.
 """
 
@@ -12,11 +12,12 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
 from pathlib import Path
 
 import numpy as np
 
-from hgdagger.rounds import baseline_dataset, load_evaluation, round_checkpoint
+from hgdagger.rounds import baseline_dataset, load_evaluation, plain_evaluations, round_checkpoint
 from hgdagger.stats import sign_test, wilson_interval
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json
@@ -80,16 +81,38 @@ def conditions_of(ev: dict) -> dict:
     return {k: ev[k] for k in SAME_CONDITIONS if k in ev}
 
 
+def shared_conditions(checkpoints: list[Path]) -> dict:
+    """The conditions (`conditions_of`) under which the most of these checkpoints have a held-out evaluation,
+    the most recently evaluated of those tied; {} where none has one. A report shows every row under them,
+    so that its rows compare."""
+    tally: dict[str, tuple[int, float, dict]] = {}
+    for ckpt in checkpoints:
+        newest = {}  # this checkpoint's newest evaluation under each set of conditions
+        for ev in plain_evaluations(ckpt, held_out=True):
+            newest[json.dumps(conditions_of(ev), sort_keys=True)] = ev
+        for key, ev in newest.items():
+            count, when, _ = tally.get(key, (0, 0.0, {}))
+            tally[key] = (count + 1, max(when, ev.get("evaluated", 0.0)), conditions_of(ev))
+    return max(tally.values(), key=lambda t: t[:2])[2] if tally else {}
+
+
+def report_conditions(path: Path) -> dict:
+    """The evaluation conditions a report of dataset `path` shows: those its rounds' checkpoints share most."""
+    checkpoints = [round_checkpoint(path, n) for n in Dataset.open(path).rounds()]
+    return shared_conditions([c for c in checkpoints if (c / "model.safetensors").exists()])
+
+
 def _against_round_0(path: Path, ev: dict) -> dict | None:
     start = load_evaluation(round_checkpoint(path, 0), **conditions_of(ev))
     return None if start is None else paired(start, ev)
 
 
 def round_report(path: Path) -> list[dict]:
-    """One row per round: its intervention metrics, the newest autonomous evaluation of its checkpoint on
-    seeds it did not train on, and from round 1 on that evaluation paired with round 0's on the same seeds
-    (`vs_round_0`)."""
+    """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint on seeds it
+    did not train on (the newest under the conditions most rounds share), and from round 1 on that evaluation
+    paired with round 0's on the same seeds (`vs_round_0`)."""
     ds = Dataset.open(path)
+    conditions = report_conditions(path)
     rows = []
     for n in ds.rounds():
         info = ds.info(n)
@@ -104,7 +127,7 @@ def round_report(path: Path) -> list[dict]:
             if (ckpt / "lineage.json").exists():
                 lineage = read_json(ckpt / "lineage.json", "checkpoint lineage")
                 row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
-            ev = load_evaluation(ckpt, held_out=True)
+            ev = load_evaluation(ckpt, held_out=True, **conditions)
             if ev is not None:
                 row.update(**_autonomous_fields(ev), completion_time_s=ev["mean_completion_time"],
                            autonomous_progress=ev.get("mean_progress"),  # older evaluations lack it
@@ -116,16 +139,15 @@ def round_report(path: Path) -> list[dict]:
 
 
 def baseline_report(path: Path, rows: list[dict]) -> dict | None:
-    """The BC baseline's checkpoint evaluated under the conditions of the chain's last evaluated round (seeds,
-    episodes, task, image size, time limit, committed prefix), or None when there is no baseline or no
-    evaluation of it that compares."""
-    evaluated = [r for r in rows if r["eval_seed"] is not None]
+    """The BC baseline's checkpoint evaluated under the conditions the rounds' rows show (seeds, episodes,
+    task, image size, time limit, committed prefix), or None when there is no baseline or no evaluation of it
+    that compares."""
     bc = baseline_dataset(path)
     ckpt = round_checkpoint(bc, 0)
-    if not evaluated or not (bc / "dataset.json").exists() or not (ckpt / "lineage.json").exists():
+    if not any(r["eval_seed"] is not None for r in rows) or not (bc / "dataset.json").exists() \
+            or not (ckpt / "lineage.json").exists():
         return None
-    last = load_evaluation(Path(evaluated[-1]["checkpoint"]), held_out=True)
-    ev = load_evaluation(ckpt, held_out=True, **conditions_of(last))
+    ev = load_evaluation(ckpt, held_out=True, **report_conditions(path))
     if ev is None:
         return None
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
@@ -236,7 +258,7 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
                "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n), drawn "
                "with its 95 % Wilson interval."
                + (" The BC row is the baseline: round 0 and more expert demonstrations up to as many expert-labelled "
-                  "frames as the rounds, trained from round 0's checkpoint, evaluated under the last round's "
+                  "frames as the rounds, trained from round 0's checkpoint, evaluated under the rounds' "
                   "conditions."
                   if baseline else "") + "</p></body></html>")
     files["html"] = out / "report.html"

@@ -102,15 +102,20 @@ def save_evaluation(checkpoint: Path, result: dict) -> None:
     write_json(path, [*kept, {**result, "evaluated": time.time()}])
 
 
-def load_evaluation(checkpoint: Path, *, held_out: bool = False, **match) -> dict | None:
-    """The newest plain evaluation (no crumple, no perturbation) of a checkpoint whose fields equal `match`
-    (e.g. seed=5000, episodes=20), or None; with `held_out`, only one on none of the seeds it trained on."""
+def plain_evaluations(checkpoint: Path, *, held_out: bool = False) -> list[dict]:
+    """A checkpoint's kept evaluations without crumple or perturbation, newest last; with `held_out`, only
+    those on none of the seeds it trained on (a record older than that count is taken as held out)."""
     path = checkpoint / EVALUATIONS
     kept = read_json(path, "evaluation log") if path.exists() else []
-    plain = [e for e in kept if not e["crumple"] and not e["perturb"]
-             and not (held_out and e.get("seeds_in_training"))
-             and all(e.get(k) == v for k, v in match.items())]
-    return plain[-1] if plain else None
+    return [e for e in kept if not e["crumple"] and not e["perturb"] and not (held_out and e.get("seeds_in_training"))]
+
+
+def load_evaluation(checkpoint: Path, *, held_out: bool = False, **match) -> dict | None:
+    """The newest plain evaluation of a checkpoint whose fields equal `match` (e.g. seed=5000, episodes=20),
+    or None."""
+    found = [e for e in plain_evaluations(checkpoint, held_out=held_out)
+             if all(e.get(k) == v for k, v in match.items())]
+    return found[-1] if found else None
 
 
 def check_rounds(ds: Dataset, path: Path, n: int) -> None:

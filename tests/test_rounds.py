@@ -141,6 +141,27 @@ def test_a_success_rate_comes_with_its_wilson_interval():
     assert wilson_interval(0, 0) == (0.0, 1.0)  # no episode: nothing is known
 
 
+def test_a_report_shows_its_rows_under_the_conditions_most_checkpoints_were_evaluated_under(tmp_path):
+    from hgdagger.report import shared_conditions
+    from hgdagger.rounds import save_evaluation
+
+    def evaluate(ckpt, seed, time_limit=20.0, in_training=0):
+        save_evaluation(ckpt, {"seed": seed, "episodes": 20, "task": "towel", "time_limit": time_limit,
+                               "crumple": False, "perturb": False, "seeds_in_training": in_training})
+
+    a, b, c = (tmp_path / n for n in "abc")
+    for ckpt in (a, b, c):
+        ckpt.mkdir()
+        evaluate(ckpt, 5000)
+    evaluate(c, 6000)  # newer, but only one checkpoint has it
+    evaluate(a, 10_000, in_training=3)  # on seeds a trained on: never a report's figure
+    evaluate(b, 10_000, in_training=3)
+    assert shared_conditions([a, b, c]) == {"seed": 5000, "episodes": 20, "task": "towel", "time_limit": 20.0}
+    evaluate(a, 6000, time_limit=20.0)  # 6000 now ties 5000 on two checkpoints (a and c) and is newer
+    assert shared_conditions([a, c])["seed"] == 6000 and shared_conditions([b])["seed"] == 5000
+    assert shared_conditions([tmp_path / "none"]) == {}
+
+
 def test_a_sign_test_weighs_the_seeds_one_evaluation_folds_and_the_other_does_not():
     from hgdagger.report import paired
     from hgdagger.stats import sign_test
@@ -265,11 +286,11 @@ def test_eval_warns_of_training_seeds_and_the_report_shows_only_held_out_compara
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["seeds_in_training"] == 1 and json.loads(r.stdout)["time_limit"] == 5
     assert "1 of these 1 seeds are those of episodes checkpoints/exp/round_002 trained on" in r.stderr
-    # The baseline evaluated again on the held-out seeds, but with a shorter time limit. Neither newer
-    # evaluation compares, and the report keeps showing the experiment's own.
-    r = hgdagger("eval", "--policy", "checkpoints/exp-bc/round_000", "--episodes", "1", "--seed", "5000",
+    # Round 2 evaluated again on the held-out seeds, but with a shorter time limit: held out, yet not under the
+    # conditions the other rounds and the baseline share. The report keeps showing the experiment's own.
+    r = hgdagger("eval", "--policy", "checkpoints/exp/round_002", "--episodes", "1", "--seed", "5000",
                  "--image-size", "48x64", "--time-limit", "4", cwd=cwd)
     assert r.returncode == 0, r.stderr
     report = json.loads(hgdagger("report", "--dataset", "./exp", "--json", cwd=cwd).stdout)
-    assert report["rounds"] == result["rounds"] and report["rounds"][2]["eval_seed"] == 5000
+    assert report["rounds"] == result["rounds"] and report["rounds"][2]["eval_time_limit"] == 5
     assert report["bc_baseline"] == result["bc_baseline"] and report["bc_baseline"]["eval_time_limit"] == 5
