@@ -481,9 +481,11 @@ def experiment(
     result = run_experiment(cfg, say=(lambda m: print(m, file=sys.stderr)) if as_json else print)
 
     def render(r: dict) -> None:
+        from hgdagger.report import SUCCESS_FORMAT, cell
+
         for row in r["rounds"]:
             rate = "–" if row["intervention_rate"] is None else f"{row['intervention_rate']:.1%}"
-            ok = "–" if row["autonomous_success"] is None else f"{row['autonomous_success']:.0%}"
+            ok = cell(row, "autonomous_success", SUCCESS_FORMAT)
             phases = r["phases"].get(str(row["round"]), {})
             took = ", ".join(f"{k[:-2]} {phases[k] / 60:.1f}" for k in ("collect_s", "train_s", "eval_s")
                              if k in phases)
@@ -491,7 +493,7 @@ def experiment(
                   + (f" (minutes: {took})" if took else ""))
         if r.get("bc_baseline"):
             print(f"BC baseline ({r['bc_baseline']['frames']} expert frames): "
-                  f"autonomous success {r['bc_baseline']['autonomous_success']:.0%}")
+                  f"autonomous success {cell(r['bc_baseline'], 'autonomous_success', SUCCESS_FORMAT)}")
         print(f"report: {r['files']['html']} ({r['wall_seconds']:.0f} s)")
 
     _emit(result, as_json, render)

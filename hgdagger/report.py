@@ -213,11 +213,12 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     return files
 
 
+SUCCESS_FORMAT = "{:.0%} ({autonomous_folded}/{eval_episodes})"  # a success alone and of how many episodes
 COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", "frames", "{}"),
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
            ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"), ("rescued", "rescued", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
-           ("autonomous_success", "autonomous success", "{:.0%} ({autonomous_folded}/{eval_episodes})"),
+           ("autonomous_success", "autonomous success", SUCCESS_FORMAT),
            ("autonomous_progress", "fold progress", "{:.2f}"),
            ("completion_time_s", "completion (s)", "{:.1f}"),
            ("train_seconds", "train (s)", "{:.0f}")]

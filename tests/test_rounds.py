@@ -197,9 +197,10 @@ def test_a_finished_experiment_run_again_redoes_nothing_and_prints_its_phases(ex
     assert again.returncode == 0, again.stderr
     assert sorted((p, p.stat().st_mtime_ns) for p in cwd.rglob("*") if "reports" not in p.parts) == kept
     assert json.loads((cwd / "reports" / "exp" / "phases.json").read_text()) == result["phases"]
-    minutes = result["phases"]["1"]
-    assert (f"round 1: intervention rate {result['rounds'][1]['intervention_rate']:.1%}, autonomous success "
-            f"{result['rounds'][1]['autonomous_success']:.0%} (minutes: collect {minutes['collect_s'] / 60:.1f}, "
+    minutes, one = result["phases"]["1"], result["rounds"][1]
+    assert (f"round 1: intervention rate {one['intervention_rate']:.1%}, autonomous success "
+            f"{one['autonomous_success']:.0%} ({one['autonomous_folded']}/{one['eval_episodes']}) "
+            f"(minutes: collect {minutes['collect_s'] / 60:.1f}, "
             f"train {minutes['train_s'] / 60:.1f}, eval {minutes['eval_s'] / 60:.1f})") in again.stdout
 
 
