@@ -406,6 +406,7 @@ def report(
         baseline_report,
         cell,
         paired_lines,
+        report_conditions,
         round_report,
         table_rows,
         write_report,
@@ -413,8 +414,9 @@ def report(
     from hgdagger.rounds import report_root
 
     path = dataset_path(dataset)
-    rows = round_report(path)
-    baseline = baseline_report(path, rows)
+    conditions = report_conditions(path)
+    rows = round_report(path, conditions)
+    baseline = baseline_report(path, conditions)
     files = write_report(path, rows, out or report_root(path), baseline)
     result = {"dataset": str(path), "rounds": rows, "bc_baseline": baseline,
               "files": {k: str(v) for k, v in files.items()}}

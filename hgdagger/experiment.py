@@ -27,7 +27,7 @@ from pathlib import Path
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
-from hgdagger.report import baseline_report, round_report, write_report
+from hgdagger.report import baseline_report, report_conditions, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
     aggregate,
@@ -236,12 +236,13 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                               intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
                               draws=cfg.draws)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
-    rows = round_report(path)
+    conditions = report_conditions(path)  # of the rounds' checkpoints: the baseline's evaluation adds none
+    rows = round_report(path, conditions)
     result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
         _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, log, say)
-        result["bc_baseline"] = baseline_report(path, rows)
+        result["bc_baseline"] = baseline_report(path, conditions)
     out = report_root(path)
     files = write_report(path, rows, out, result.get("bc_baseline"))
     result["files"] = {k: str(v) for k, v in files.items()}

@@ -107,12 +107,11 @@ def _against_round_0(path: Path, ev: dict) -> dict | None:
     return None if start is None else paired(start, ev)
 
 
-def round_report(path: Path) -> list[dict]:
+def round_report(path: Path, conditions: dict) -> list[dict]:
     """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint on seeds it
-    did not train on (the newest under the conditions most rounds share), and from round 1 on that evaluation
-    paired with round 0's on the same seeds (`vs_round_0`)."""
+    did not train on (the newest under `conditions`, from `report_conditions`), and from round 1 on that
+    evaluation paired with round 0's on the same seeds (`vs_round_0`)."""
     ds = Dataset.open(path)
-    conditions = report_conditions(path)
     rows = []
     for n in ds.rounds():
         info = ds.info(n)
@@ -138,16 +137,15 @@ def round_report(path: Path) -> list[dict]:
     return rows
 
 
-def baseline_report(path: Path, rows: list[dict]) -> dict | None:
-    """The BC baseline's checkpoint evaluated under the conditions the rounds' rows show (seeds, episodes,
-    task, image size, time limit, committed prefix), or None when there is no baseline or no evaluation of it
-    that compares."""
+def baseline_report(path: Path, conditions: dict) -> dict | None:
+    """The BC baseline's checkpoint evaluated under the conditions the rounds' rows show (`report_conditions`:
+    seeds, episodes, task, image size, time limit, committed prefix), or None when there is no baseline, no
+    evaluated round, or no evaluation of the baseline that compares."""
     bc = baseline_dataset(path)
     ckpt = round_checkpoint(bc, 0)
-    if not any(r["eval_seed"] is not None for r in rows) or not (bc / "dataset.json").exists() \
-            or not (ckpt / "lineage.json").exists():
+    if not conditions or not (bc / "dataset.json").exists() or not (ckpt / "lineage.json").exists():
         return None
-    ev = load_evaluation(ckpt, held_out=True, **report_conditions(path))
+    ev = load_evaluation(ckpt, held_out=True, **conditions)
     if ev is None:
         return None
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
