@@ -88,6 +88,8 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
     return {
         "benchmark": "sim",
         "sim_seconds": sim_time,
+        "ticks": ticks,
+        "episodes": len(episodes),
         "control_hz": config.control_hz,
         "views": list(config.cameras),
         "image_size": [config.image_height, config.image_width],

@@ -69,6 +69,7 @@ class ChunkExecutor:
         self._ready: tuple[int, np.ndarray, int] | None = None  # (generation, chunk, tick requested)
         self._generation = 0
         self._tick = 0
+        self._arrived = threading.Event()  # set while a chunk waits to be taken by the next step
 
     def reset(self) -> None:
         """Forget the current chunk, any inference in flight and the last action (`step` returns None until a
@@ -76,6 +77,12 @@ class ChunkExecutor:
         with self._lock:
             self._generation += 1
             self._chunk, self._pending, self._ready, self._index, self._last = None, None, None, 0, None
+            self._arrived.clear()
+
+    def wait_for_chunk(self, timeout: float) -> bool:
+        """Block until a requested chunk has arrived (the next `step` takes it); False after `timeout` s.
+        For callers that drive time by chunk arrivals rather than by the clock."""
+        return self._arrived.wait(timeout)
 
     def _check(self, chunk: np.ndarray) -> np.ndarray | None:
         chunk = np.asarray(chunk, dtype=np.float64)
@@ -116,6 +123,7 @@ class ChunkExecutor:
             with self._lock:
                 if generation == self._generation:
                     self._ready = (generation, chunk, tick)
+                    self._arrived.set()
 
         if self.mode == "sync":
             work()
@@ -129,6 +137,7 @@ class ChunkExecutor:
         """
         with self._lock:
             ready, self._ready = self._ready, None
+            self._arrived.clear()
         if ready is not None:
             self._pending = None
             chunk = self._check(ready[1])

@@ -2,7 +2,8 @@
 
 Usage: python store_child.py DATASET ROUND FIRST_EPISODE_SEED
 Frame content is a function of (seed, step), so a reader can check every committed frame exactly.
-After each episode it waits for the commit and prints "committed <frames> <segments> <episodes>".
+It prints "opened" once the round is open for writing (any repair of an earlier kill done), then after each
+episode waits for the commit and prints "committed <frames> <segments> <episodes>".
 """
 
 import sys
@@ -29,6 +30,7 @@ def main() -> None:
     path, round_number, seed = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
     ds = Dataset.open_or_create(path, SCHEMA)
     with Recorder(ds, round_number, policy="test", queue_size=16) as rec:
+        print("opened", flush=True)
         while True:
             rec.begin_episode(seed, "fold")
             for step, g in enumerate(gates(seed)):

@@ -18,10 +18,12 @@ def test_eval_expert_reports_success_and_completion_time_as_json():
     out = json.loads(r.stdout)
     assert out["episodes"] == 2 and len(out["results"]) == 2
     assert [e["seed"] for e in out["results"]] == [5000, 5001]
-    assert 0.0 <= out["success_rate"] <= 1.0
+    # The expert folds both; the rate is the episodes' own count, each duration the simulated time of its steps.
+    assert [e["success"] for e in out["results"]] == [True, True] and out["success_rate"] == 1.0
+    for e in out["results"]:
+        assert e["duration"] == pytest.approx(e["steps"] / 50) and 1.0 < e["duration"] < out["time_limit"]
     expected = sum(e["duration"] for e in out["results"]) / 2
     assert out["mean_completion_time"] == pytest.approx(expected)
-    assert all(e["duration"] == out["time_limit"] for e in out["results"] if not e["success"])
     assert out["mean_progress"] == pytest.approx(sum(e["progress"] for e in out["results"]) / 2)
 
 
@@ -61,6 +63,7 @@ def test_bench_sim_reports_both_real_time_factors():
     r = hgdagger("bench", "sim", "--seconds", "2", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    assert out["physics_rtf"] > out["physics_views_rtf"] > 0
-    assert out["views_cost_ratio"] == pytest.approx(out["physics_rtf"] / out["physics_views_rtf"], rel=1e-6)
+    # What was simulated: 2 s of expert control at 50 Hz, replayed with and without the views.
+    assert out["sim_seconds"] == 2.0 and out["ticks"] == 100 and out["episodes"] == 1
+    assert out["physics_rtf"] > out["physics_views_rtf"] > 0  # rendering three views costs time
     assert out["peak_memory_mb"] > 0 and out["image_size"] == [240, 320]

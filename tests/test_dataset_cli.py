@@ -54,8 +54,10 @@ def test_info_and_verify(demos):
     assert [x["number"] for x in info["rounds"]] == [0, 1]
     assert info["rounds"][1]["frames"] == 11 and info["rounds"][1]["segments"] == 2
     assert info["rounds"][1]["episodes"] == 2 and info["tasks"] == ["fold the towel in half"]
-    r = hgdagger("dataset", "verify", str(demos))
-    assert r.returncode == 0 and "ok" in r.stdout, r.stderr
+    r = hgdagger("dataset", "verify", str(demos), "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)  # both rounds checked, none with a problem
+    assert report["ok"] is True and report["rounds"] == {"0": [], "1": []} and report["problems"] == []
 
 
 def test_lerobot_export_reads_back_with_lerobot_and_imports(demos, tmp_path):

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+from safetensors.numpy import load_file, save_file
 
 from hgdagger.report import COLUMNS, cell, table_rows
 from hgdagger.store import Dataset
@@ -266,12 +267,19 @@ def test_an_aggregate_cut_short_resumes_where_it_stopped(experiment, tmp_path):
         run.wait()
     cut = json.loads(lineage.read_text())
     assert 0 < cut["steps"] < 12, cut["steps"]  # a checkpoint of the unfinished run (one every 12 // 5 = 2 steps)
+    # Mark the kept run: its raw weights of one layer moved by +1. A run that recomputed the first steps would
+    # start again from round 1's weights and lose the mark; one that goes on from the kept state carries it.
+    state = lineage.parent / "optimizer.safetensors"
+    tensors, name = load_file(str(state)), "weights.expert.action_out.weight"
+    kept = tensors[name].copy()
+    save_file({**tensors, name: kept + 1.0}, str(state))
     # Not refused as "already holds a checkpoint": the run goes on from its step and keeps its losses.
     r = hgdagger("aggregate", "--round", "2", "--dataset", "./exp", "--steps", "12", "--json", cwd=work)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["resumed"] is True
     done = json.loads(lineage.read_text())
     assert done["steps"] == 12 and done["loss_curve"][:cut["steps"]] == cut["loss_curve"]
+    moved = load_file(str(state))[name] - kept  # the remaining steps move each weight by about lr a step
+    assert abs(float(moved.mean()) - 1.0) < 0.05, float(moved.mean())
     refused(hgdagger("aggregate", "--round", "2", "--dataset", "./exp", cwd=work), "already holds a checkpoint")
 
 

@@ -45,10 +45,11 @@ def test_views_change_when_the_arm_moves(scene):
 
 def test_control_tick_is_50_hz(scene):
     scene.reset(0)
+    start = scene.data.time
     for _ in range(10):
         info = scene.step(scene.qpos())
-    assert info.t == pytest.approx(0.2)
-    assert not info.done
+    assert scene.data.time - start == pytest.approx(0.2)  # the physics advanced 20 ms a tick
+    assert info.t == pytest.approx(0.2) and not info.done
 
 
 def _drive(scene, ik, arm, pos, opening, ticks):

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 from hgdagger.store import Dataset
 
@@ -14,6 +15,23 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def listening_addresses(port: int) -> set[str]:
+    """The local IPv4 and IPv6 addresses the kernel has a listening TCP socket on `port` for (/proc/net/tcp*)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            address, hex_port = local.split(":")
+            if state == "0A" and int(hex_port, 16) == port:  # 0A: LISTEN
+                raw = bytes.fromhex(address)
+                if len(raw) == 4:
+                    found.add(socket.inet_ntop(socket.AF_INET, raw[::-1]))
+                else:  # four little-endian 32-bit words
+                    words = b"".join(raw[i:i + 4][::-1] for i in range(0, 16, 4))
+                    found.add(socket.inet_ntop(socket.AF_INET6, words))
+    return found
 
 
 def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
@@ -32,8 +50,11 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
         assert server.poll() is None, "serve exited early"
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
         assert "<html" in page.lower()
-        with socket.socket() as s:  # bound to loopback only
-            assert s.connect_ex(("127.0.0.1", port)) == 0
+        # Bound to 127.0.0.1 alone: the kernel lists that one listening address, and a connection to any other
+        # address of the machine is refused (127.0.0.2 stands for them: a server bound to 0.0.0.0 answers there).
+        assert listening_addresses(port) == {"127.0.0.1"}
+        with socket.socket() as s:
+            assert s.connect_ex(("127.0.0.2", port)) != 0
         second = subprocess.run([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
                                 capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert second.returncode == 2

@@ -96,10 +96,10 @@ def test_release_discards_the_stale_chunk_and_infers_from_a_fresh_observation(sc
     session.release()
     session.tick()
     np.testing.assert_array_equal(scene.command, held)  # holds: no action of the stale chunk runs
-    deadline = time.time() + 30
-    while policy.executor.stats.chunks == chunks and time.time() < deadline:
+    while True:  # ticks until the fresh chunk arrives (drives time by it, not by the clock)
         session.tick()
-        time.sleep(0.005)
+        if policy.executor.stats.chunks > chunks or not policy.executor.wait_for_chunk(120):
+            break
     # The chunk now running was inferred from the observation at the release, not before it.
     assert policy.executor.stats.chunks == chunks + 1
     assert policy.chunk_times[-1] == pytest.approx(released_at)

@@ -151,19 +151,23 @@ def test_sampler_draws_the_frames_of_episodes_that_did_not_fold_by_their_weight(
 
 
 def test_recording_does_not_stall_the_control_loop(ds):
-    big = Schema(fps=50, cameras=("top", "left_wrist", "right_wrist"), image_size=(240, 320),
+    # Frames that take the writer long to compress (three 480x640 views of noise) handed over as fast as the
+    # control thread can: it must be done long before the writer is. A recorder that wrote on the control
+    # thread, even one batch at a time, would have written all but the last partial batch by then. (How short
+    # each call is, is the benchmark's question: `hgdagger bench store`.)
+    big = Schema(fps=50, cameras=("top", "left_wrist", "right_wrist"), image_size=(480, 640),
                  state_names=STATE_NAMES, action_names=STATE_NAMES)
     d = Dataset.create(ds.path.parent / "big", big)
     rng = np.random.default_rng(0)
-    images = {c: rng.integers(0, 255, (240, 320, 3), np.uint8) for c in big.cameras}
+    images = {c: rng.integers(0, 255, (480, 640, 3), np.uint8) for c in big.cameras}
     with Recorder(d, 1, policy="test") as rec:
         rec.begin_episode(0, "fold")
         for t in range(100):
             rec.add_step(Observation(images, np.zeros(14), "fold", t / 50), np.zeros(14), True)
-            time.sleep(0.02)
+        written_when_handed = rec.writer.frames
         rec.end_episode(True, 2.0)
-    assert np.percentile(rec.stats.stalls, 99) < 0.005
-    assert d.reader(1).frames == 100
+    assert written_when_handed <= 50, written_when_handed
+    assert len(rec.stats.stalls) == 100 and d.reader(1).frames == 100
 
 
 def _check_frames(ds: Dataset, n: int) -> None:
@@ -190,7 +194,13 @@ def test_sigkill_at_random_moments_loses_nothing_committed(tmp_path):
     for kill in range(kills):
         child = subprocess.Popen([sys.executable, str(HERE / "store_child.py"), str(path), "1", str(seed)],
                                  stdout=subprocess.PIPE, text=True, env=env)
-        time.sleep(float(rng.uniform(1.5, 3.0)))  # includes interpreter start-up: kills land anywhere
+        # Most kills land while the child writes (timed from its "opened"); every fourth anywhere from its start,
+        # start-up and the repair of the last kill included. The first one waits: the dataset must exist.
+        if kill % 4 == 3:
+            time.sleep(float(rng.uniform(0.0, 2.0)))
+        else:
+            assert child.stdout.readline() == "opened\n", "the recording child failed to start"
+            time.sleep(float(rng.uniform(0.0, 1.0)))
         child.send_signal(signal.SIGKILL)
         out, _ = child.communicate()
         reported = [tuple(map(int, line.split()[1:])) for line in out.splitlines() if line.startswith("committed")]

@@ -75,21 +75,34 @@ def test_torchrun_two_processes_match_one(tmp_path):
 def test_the_checkpoint_holds_the_weight_average_and_the_raw_weights_resume(tmp_path):
     from safetensors.torch import load_file
 
+    def weights(out: Path) -> tuple[dict, dict]:
+        raw = load_file(str(out / "optimizer.safetensors"))
+        return load_file(str(out / "model.safetensors")), {k[len("weights."):]: v for k, v in raw.items()
+                                                           if k.startswith("weights.")}
+
     policy = small_policy()
     start = {k: v.clone() for k, v in policy.state_dict().items()}
-    train(policy, itertools.repeat(global_batch()), TrainConfig(steps=20, lr=1e-3, warmup=2, ema=0.9),
-          out=tmp_path / "ckpt")
-    saved, raw = load_file(str(tmp_path / "ckpt" / "model.safetensors")), load_file(
-        str(tmp_path / "ckpt" / "optimizer.safetensors"))
+    cfg = TrainConfig(steps=30, lr=1e-3, warmup=2, ema=0.9, checkpoint_every=10)
+    with pytest.raises(Interrupted):  # dies during step 21; the checkpoint of step 20 stays
+        train(policy, batches_then_crash(20), cfg, out=tmp_path / "ckpt")
+    saved, raw = weights(tmp_path / "ckpt")
     name = "expert.action_out.weight"
-    average, latest = saved[name], raw[f"weights.{name}"]
     # The average lies between the start and the latest weights, closer to the latest than the start is.
-    assert not torch.equal(average, latest)
-    assert (average - latest).norm() < (start[name] - latest).norm()
-    assert torch.equal(policy.state_dict()[name], average)  # the caller holds what the checkpoint holds
+    assert not torch.equal(saved[name], raw[name])
+    assert (saved[name] - raw[name]).norm() < (start[name] - raw[name]).norm()
+    # Resumed, the run goes on from the raw weights and the average kept in the checkpoint: both end as in
+    # one uninterrupted run (an average started afresh, or raw weights replaced by the average, would not).
+    resumed = load_checkpoint(tmp_path / "ckpt").train()
+    train(resumed, itertools.repeat(global_batch()), cfg, out=tmp_path / "ckpt", resume=True)
+    train(small_policy(), itertools.repeat(global_batch()), cfg, out=tmp_path / "straight")
+    (resumed_avg, resumed_raw), (straight_avg, straight_raw) = weights(tmp_path / "ckpt"), weights(
+        tmp_path / "straight")
+    for key in (name, "expert.action_in.weight"):
+        torch.testing.assert_close(resumed_raw[key], straight_raw[key], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(resumed_avg[key], straight_avg[key], rtol=1e-4, atol=1e-6)
+    assert torch.equal(resumed.state_dict()[name], resumed_avg[name])  # the caller holds what the checkpoint holds
     plain = small_policy()
     train(plain, itertools.repeat(global_batch()), TrainConfig(steps=20, lr=1e-3, warmup=2, ema=0.0),
           out=tmp_path / "plain")
-    plain_saved = load_file(str(tmp_path / "plain" / "model.safetensors"))
-    plain_raw = load_file(str(tmp_path / "plain" / "optimizer.safetensors"))
-    assert torch.equal(plain_saved[name], plain_raw[f"weights.{name}"])  # ema=0: the average is the latest
+    plain_saved, plain_raw = weights(tmp_path / "plain")
+    assert torch.equal(plain_saved[name], plain_raw[name])  # ema=0: the average is the latest

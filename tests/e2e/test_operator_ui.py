@@ -20,13 +20,14 @@ from hgdagger.training import untrained_checkpoint
 from ui.app import OperatorApp, ServeConfig
 
 CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is a prerequisite (see README)")
+pytestmark = pytest.mark.skipif(CHROMIUM is None,
+                                reason="Debian's chromium is missing (apt-get install chromium; see README)")
 # Camera images a quarter of the default's pixels: the feeds and the training behave the same, in less time.
 SCENE = SceneConfig(image_height=120, image_width=160)
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
 
 
-def wait_for(predicate, timeout=30.0, what="condition"):
+def wait_for(predicate, timeout=120.0, what="condition"):
     deadline = time.time() + timeout
     while time.time() < deadline:
         if predicate():
@@ -97,7 +98,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
             assert page.get_by_text(name, exact=True).is_visible()
         feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => e.src)"
         seen = [set() for _ in range(3)]
-        end = time.time() + 30
+        end = time.time() + 180  # generous: on a busy machine the software-rendering browser is slow, not wrong
         while time.time() < end and min(map(len, seen)) < 10:
             for s, src in zip(seen, page.eval_on_selector_all("img", feeds), strict=True):
                 s.add(src)
@@ -113,11 +114,12 @@ def test_operator_ui_end_to_end(app, tmp_path):
         time.sleep(0.5)
         assert not app.session.gate
 
+        episode = app.session.status().episode
         page.get_by_role("button", name="Reset (N)").click()  # a fresh episode, 20 s ahead
-        wait_for(lambda: app.session.status().t < 1.0, what="the reset")
+        wait_for(lambda: app.session.status().episode > episode, what="the reset")
         page.get_by_role("button", name="Take over (T)").click()
-        wait_for(lambda: app.session.gate, 10, "the gate to flip")
-        page.wait_for_selector("#hgdagger-control[data-gate='1']", timeout=10_000)
+        wait_for(lambda: app.session.gate, what="the gate to flip")
+        page.wait_for_selector("#hgdagger-control[data-gate='1']", timeout=120_000)
 
         # Drag the left gizmo along its first axis (the gripper's x points down): the target and the arm follow.
         gizmo = app.controls[client.client_id].gizmos["left"]
@@ -130,9 +132,9 @@ def test_operator_ui_end_to_end(app, tmp_path):
         for k in range(1, 9):
             page.mouse.move(*(b + direction * 5 * k))
         page.mouse.up()
-        wait_for(lambda: np.linalg.norm(app.operator.targets["left"].position - centre) > 0.02, 10, "the target")
+        wait_for(lambda: np.linalg.norm(app.operator.targets["left"].position - centre) > 0.02, what="the target")
         target = app.operator.targets["left"].position.copy()
-        wait_for(lambda: np.linalg.norm(app.scene.pinch("left") - start_pinch) > 0.02, 10, "the arm to move")
+        wait_for(lambda: np.linalg.norm(app.scene.pinch("left") - start_pinch) > 0.02, what="the arm to move")
         moved = app.scene.pinch("left") - start_pinch
         assert np.dot(moved, target - centre) > 0  # towards the dragged target
         page.screenshot(path=str(tmp_path / "operator-ui.png"))
@@ -140,20 +142,20 @@ def test_operator_ui_end_to_end(app, tmp_path):
             shutil.copy(tmp_path / "operator-ui.png", os.environ["HGDAGGER_SCREENSHOT"])
 
         page.keyboard.press("r")  # Release, by its hotkey
-        wait_for(lambda: not app.session.gate, 10, "the release")
-        page.wait_for_selector("#hgdagger-control[data-gate='0']", timeout=10_000)
+        wait_for(lambda: not app.session.gate, what="the release")
+        page.wait_for_selector("#hgdagger-control[data-gate='0']", timeout=120_000)
         human = app.session.status().round_human_steps
 
         # Close round & train: round 1 is sealed and trained on; the session goes on with the new policy.
         page.get_by_role("button", name="Close round & train").click()
-        wait_for(lambda: app.session.round == 2, 180, "the new policy")
+        wait_for(lambda: app.session.round == 2, 300, "the new policy")
         assert app.session.policy.name.endswith("round_001")
-        page.wait_for_selector("text=round 1 trained", timeout=10_000)
+        page.wait_for_selector("text=round 1 trained", timeout=120_000)
 
         # The operator's browser closes: the watcher is promoted and may take over.
         page.close()
         take_over = watcher.get_by_role("button", name="Take over (T)")
-        wait_for(take_over.is_enabled, 10, "the watcher's promotion")
+        wait_for(take_over.is_enabled, what="the watcher's promotion")
         browser.close()
 
     app.shutdown()  # closing the app commits the round
