@@ -4,7 +4,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 import urllib.request
 from pathlib import Path
 
@@ -42,11 +41,9 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
                               # as from a terminal: a test run started in the background inherits SIGINT ignored
                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
+        line = ""
+        while "hgdagger: open http://" not in line and server.poll() is None:  # pytest-timeout bounds a hang
             line = server.stdout.readline()
-            if f"hgdagger: open http://localhost:{port}" in line or server.poll() is not None:
-                break
         assert server.poll() is None, "serve exited early"
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
         assert "<html" in page.lower()
@@ -55,6 +52,7 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
         assert listening_addresses(port) == {"127.0.0.1"}
         with socket.socket() as s:
             assert s.connect_ex(("127.0.0.2", port)) != 0
+        assert f"hgdagger: open http://localhost:{port} " in line, line
         second = subprocess.run([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
                                 capture_output=True, text=True, timeout=60, cwd=tmp_path)
         assert second.returncode == 2
