@@ -201,10 +201,10 @@ def bench_store(seconds: float = 6.0) -> dict:
 
 def bench_policy(seconds: float = 3.0) -> dict:
     """Tiny preset, H=50, 10 Euler steps, on the CPU: chunk latency, denoising time of the pruned expert
-    against the full one on the same prefix, and training throughput."""
+    against the full one on the same prefix, and training throughput, of the image lane and the state lane."""
     import torch
 
-    from policy import PolicyConfig, VLAPolicy, flow_loss, sample_actions
+    from policy import PolicyConfig, VLAPolicy, flow_loss, get_preset, sample_actions
     from policy.flow import token_times
 
     torch.manual_seed(0)
@@ -237,19 +237,27 @@ def bench_policy(seconds: float = 3.0) -> dict:
         return run
 
     t_pruned, t_full = timed(denoise(pruned)), timed(denoise(full))
-    train_policy = VLAPolicy(PolicyConfig()).train()
-    opt = torch.optim.AdamW(train_policy.parameters(), lr=1e-4)
     batch = 8
-    imgs = torch.randint(0, 256, (batch, 3, 240, 320, 3), dtype=torch.uint8, generator=g)
 
-    def step() -> None:
-        loss, _ = flow_loss(train_policy, imgs, text * batch, torch.randn(batch, 14), torch.randn(batch, 50, 14),
-                            torch.ones(batch, 50, dtype=torch.bool), torch.randint(0, 21, (batch,)))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    def train_step(cfg: PolicyConfig, observation: torch.Tensor) -> Callable[[], None]:
+        policy = VLAPolicy(cfg).train()
+        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
 
-    t_step = timed(step, min_runs=3)
+        def step() -> None:
+            loss, _ = flow_loss(policy, observation, text * batch, torch.randn(batch, 14), torch.randn(batch, 50, 14),
+                                torch.ones(batch, 50, dtype=torch.bool), torch.randint(0, 21, (batch,)))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        return step
+
+    # The image lane (three 240x320 views) and the state lane (nine keypoints) train the same expert.
+    t_step = timed(train_step(PolicyConfig(), torch.randint(0, 256, (batch, 3, 240, 320, 3), dtype=torch.uint8,
+                                                            generator=g)), min_runs=3)
+    state_cfg = get_preset("state")
+    t_state = timed(train_step(state_cfg, torch.randn(batch, 3 * state_cfg.keypoints, generator=g)), min_runs=3)
+    state_policy = VLAPolicy(state_cfg).eval()
+    state_latency = timed(lambda: sample_actions(state_policy, torch.randn(1, 3 * state_cfg.keypoints), text, state))
     params = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     return {
         "benchmark": "policy",
@@ -264,6 +272,9 @@ def bench_policy(seconds: float = 3.0) -> dict:
         "pruned_over_full": t_pruned / t_full,
         "pruned_over_full_goal": 0.55,
         "train_samples_per_s": batch / t_step,
+        "state_lane_train_samples_per_s": batch / t_state,
+        "state_over_image_train_speed": t_step / t_state,
+        "state_lane_chunk_latency_ms": 1000 * state_latency,
         "params_backbone": params(pruned.backbone),
         "params_expert_pruned": params(pruned.expert),
         "params_expert_full": params(full.expert),

@@ -20,6 +20,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 _state = {"debug": False}
 DRAWS_HELP = "Flow noise draws per sample and backbone pass (more signal per step for a little more time)."
 TIME_LIMIT_HELP = "Seconds of simulated time an episode may run (default: the task's, 20 s for the towel)."
+CAMERAS_HELP = ("Render and record the three cameras (--no-cameras: only the joint state and the keypoints, "
+                "for the state lane; default: as the dataset was recorded).")
+GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of failure) or 'discrepancy' (when "
+             "the policy's commanded motion departs from the expert's).")
+PRESET_HELP = "Policy preset: 'tiny' (the image lane) or 'state' (the low-dimensional lane; renders no camera)."
 FAILED_WEIGHT_HELP = ("Draw each frame of an episode that did not fold this many times as often as one of an "
                       "episode that did (0 leaves them out); 1 = plain.")
 
@@ -120,18 +125,16 @@ def demos(
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
     time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     rerun: Annotated[Path | None, typer.Option(help="Also write one rerun .rrd per episode into this folder.")] = None,
+    cameras: Annotated[bool | None, typer.Option("--cameras/--no-cameras", help=CAMERAS_HELP)] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Record the scripted expert's episodes as round 0 (demonstrations) of a dataset."""
     from rich.progress import Progress
 
     from hgdagger.demos import record_demos
-    from hgdagger.scene import SceneConfig, get_task
 
-    get_task(task)
-    h, w = _image_size(image_size)
-    config = SceneConfig(task=task, image_height=h, image_width=w, time_limit=time_limit)
     path = dataset_path(dataset)
+    config = _session_scene(task, image_size, path, time_limit, cameras)
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"demos -> {path}", total=episodes)
         rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job), rerun=rerun)
@@ -160,17 +163,24 @@ def _session_policy(policy: str | None, path: Path) -> str:
     return policy
 
 
-def _session_scene(task: str, image_size: str | None, path: Path, time_limit: float | None):
-    """The scene of a session recording into `path`: its cameras' size is the dataset's unless given."""
+def _session_scene(task: str, image_size: str | None, path: Path, time_limit: float | None,
+                   cameras: bool | None = None):
+    """The scene of a session recording into `path`: its cameras (all three, or none) and their size are the
+    dataset's unless given."""
     from hgdagger.scene import SceneConfig, get_task
+    from hgdagger.scene.config import CAMERAS
     from hgdagger.store import Dataset
 
     get_task(task)
+    schema = Dataset.open(path).schema if (path / "dataset.json").exists() else None
     if image_size is None:
-        h, w = Dataset.open(path).schema.image_size if (path / "dataset.json").exists() else (240, 320)
+        h, w = schema.image_size if schema is not None else (240, 320)
     else:
         h, w = _image_size(image_size)
-    return SceneConfig(task=task, image_height=h, image_width=w, time_limit=time_limit)
+    if cameras is None:
+        cameras = schema is None or bool(schema.cameras)
+    return SceneConfig(task=task, image_height=h, image_width=w, time_limit=time_limit,
+                       cameras=CAMERAS if cameras else ())
 
 
 def _session_round(round_number: int | None, path: Path, config) -> int:
@@ -207,25 +217,40 @@ def collect(
     image_size: Annotated[str | None, typer.Option(help="Camera image HEIGHTxWIDTH (default: the dataset's, "
                                                    "else 240x320).")] = None,
     time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
+    cameras: Annotated[bool | None, typer.Option("--cameras/--no-cameras", help=CAMERAS_HELP)] = None,
+    gate: Annotated[str, typer.Option(help=GATE_HELP)] = "failure",
+    threshold: Annotated[float | None, typer.Option(help="The discrepancy gate's threshold, m (default: the "
+                                                    "calibration beside round 0's checkpoint, else 0.05).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The gated session without a browser: the simulated operator takes over when the policy goes wrong."""
     from rich.progress import Progress
 
+    from hgdagger.operators.discrepancy import GATES, DiscrepancyConfig
+
+    if gate not in GATES:
+        raise UsageError(f"unknown gate {gate!r}; valid: {', '.join(GATES)}.")
     if operator != "scripted":
         raise UsageError(f"unknown operator {operator!r}; `collect` runs the simulated operator: --operator scripted "
                          "(the browser operator is `hgdagger serve`).")
     if executor not in ("sync", "rtc"):
         raise UsageError(f"unknown executor mode {executor!r}; use sync or rtc.")
     path = dataset_path(dataset)
-    config = _session_scene(task, image_size, path, time_limit)
+    config = _session_scene(task, image_size, path, time_limit, cameras)
     n = _session_round(round_number, path, config)
     spec = _session_policy(policy, path)
+    from hgdagger.rounds import round_checkpoint
+
+    calibration = round_checkpoint(path, 0) / "gate.json"
+    if threshold is None and calibration.exists():
+        threshold = float(json.loads(calibration.read_text())["threshold"])
+    discrepancy = DiscrepancyConfig(**({} if threshold is None else {"threshold": threshold}))
     from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
 
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"collect round {n} -> {path}", total=episodes)
-        result = run(path, config, spec, n, episodes, seed, mode=executor, progress=lambda r: bar.advance(job))
+        result = run(path, config, spec, n, episodes, seed, mode=executor, progress=lambda r: bar.advance(job),
+                     gate=gate, discrepancy=discrepancy)
 
     def render(r: dict) -> None:
         t = r["round_totals"]
@@ -399,7 +424,11 @@ def report(
                                              "(default reports/<dataset>).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the per-round figures as JSON.")] = False,
 ) -> None:
-    """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML."""
+    """Per round: intervention rate, takeovers, time to first takeover, autonomous success; table, PNGs, HTML.
+
+    For an experiment of several chains (datasets <dataset>-chain0, -chain1, ...): per round the mean and range
+    across chains, and the last round against BC seed by seed, pooled over the chains."""
+    from hgdagger.chains import chain_paths, chains_report, write_chains_report
     from hgdagger.report import (
         COLUMNS,
         PAIRED_TITLE,
@@ -414,6 +443,11 @@ def report(
     from hgdagger.rounds import report_root
 
     path = dataset_path(dataset)
+    if not (path / "dataset.json").exists() and chain_paths(path):
+        joint = chains_report(path)
+        files = write_chains_report(joint, out or report_root(path))
+        _emit({**joint, "files": {k: str(v) for k, v in files.items()}}, as_json, _render_chains)
+        return
     conditions = report_conditions(path)
     rows = round_report(path, conditions)
     baseline = baseline_report(path, conditions)
@@ -470,17 +504,26 @@ def experiment(
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "experiment",
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
     time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
+    preset: Annotated[str, typer.Option(help=PRESET_HELP)] = "tiny",
+    gate: Annotated[str, typer.Option(help=GATE_HELP)] = "failure",
+    chains: Annotated[int, typer.Option(min=1, help="Independent chains (own seeds for demonstrations, training "
+                                        "and collection; the same held-out seeds), each with its BC baseline.")] = 1,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
-    from hgdagger.experiment import ExperimentConfig, run_experiment
+    from hgdagger.experiment import ExperimentConfig, run_chains, run_experiment
 
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
                            batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
-                           image_size=_image_size(image_size), time_limit=time_limit)
-    result = run_experiment(cfg, say=(lambda m: print(m, file=sys.stderr)) if as_json else print)
+                           image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate)
+    say = (lambda m: print(m, file=sys.stderr)) if as_json else print
+    if chains > 1:
+        result = run_chains(cfg, chains, say)
+        _emit(result, as_json, _render_chains)
+        return
+    result = run_experiment(cfg, say=say)
 
     def render(r: dict) -> None:
         from hgdagger.report import SUCCESS_FORMAT, cell
@@ -499,6 +542,21 @@ def experiment(
         print(f"report: {r['files']['html']} ({r['wall_seconds']:.0f} s)")
 
     _emit(result, as_json, render)
+
+
+def _render_chains(r: dict) -> None:
+    from hgdagger.chains import chains_lines
+
+    def fmt(s: dict | None) -> str:
+        return "–" if s is None else f"{s['mean']:.1%} ({s['min']:.1%}-{s['max']:.1%})"
+
+    print(f"{r['experiment']}: {len(r['chains'])} chains (mean over chains, range in brackets)")
+    for row in r["rounds"]:
+        print(f"round {row['round']}: intervention rate {fmt(row['intervention_rate'])}, success alone "
+              f"{fmt(row['autonomous_success'])}, human frames from folded episodes {fmt(row['folded_share'])}")
+    for line in chains_lines(r):
+        print(line)
+    print(f"report: {r['files']['html']}")
 
 
 export_app = typer.Typer(help="Write a dataset in another format.", no_args_is_help=True)

@@ -12,7 +12,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hgdagger.demos import schema_for
+from hgdagger.errors import UsageError
 from hgdagger.operators import GatingConfig, ScriptedOperator
+from hgdagger.operators.discrepancy import GATES, DiscrepancyConfig, DiscrepancyOperator
 from hgdagger.policy_controller import load_policy
 from hgdagger.report import intervention_summary
 from hgdagger.rounds import next_seed
@@ -21,15 +23,27 @@ from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
 
 
+def simulated_operator(gate: str, config: SceneConfig, gating: GatingConfig | None = None,
+                       discrepancy: DiscrepancyConfig | None = None) -> ScriptedOperator:
+    """The simulated operator of `gate`: 'failure' (steps in on evidence of failure) or 'discrepancy' (on the
+    policy's departure from the expert's motion, the failure rules as backstop)."""
+    if gate not in GATES:
+        raise UsageError(f"unknown gate {gate!r}; valid: {', '.join(GATES)}.")
+    if gate == "failure":
+        return ScriptedOperator(gating, scene_config=config)
+    return DiscrepancyOperator(discrepancy, gating, scene_config=config)
+
+
 def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int,
             seed: int | None = None, gating: GatingConfig | None = None, mode: str = "sync",
-            progress: Callable[[dict], None] | None = None) -> dict:
+            progress: Callable[[dict], None] | None = None, gate: str = "failure",
+            discrepancy: DiscrepancyConfig | None = None) -> dict:
     """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`;
     by default the round's seeds go on after those of the episodes it already holds."""
     seed = next_seed(path, round_number) if seed is None else seed
+    operator = simulated_operator(gate, config, gating, discrepancy)
     dataset = Dataset.open_or_create(path, schema_for(config))
     controller = load_policy(policy, config, mode)
-    operator = ScriptedOperator(gating, scene_config=config)
     scene = FoldingScene(config)
     try:
         recorder = Recorder(dataset, round_number, policy=controller.name)
@@ -42,6 +56,7 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
         scene.close()
     summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
+            "gate": gate, "threshold": operator.gate.threshold if gate == "discrepancy" else None,
             "takeover_reasons": dict(Counter(r for e in driven for r in e["takeovers"])),
             "given_up": sum(e["given_up"] for e in driven), "per_episode": driven, "round_totals": summary}
 
@@ -65,7 +80,10 @@ def drive(session: Session, operator: ScriptedOperator, episodes: int,
         if decision == "give_up":
             session.mark_failure()  # ends the episode here; the next starts
         else:
+            gate = session.gate
+            operator.before_tick(scene, gate, session.policy)
             session.tick()
+            operator.after_tick(session.last_action, gate)
         if len(session.results) > done:
             row = session.results[-1]
             driven.append({"seed": int(row["seed"]), "success": bool(row["success"]), "takeovers": reasons,

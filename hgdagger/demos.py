@@ -14,7 +14,7 @@ from hgdagger.store.rerun_log import EpisodeRerun
 def schema_for(config: SceneConfig) -> Schema:
     return Schema(fps=config.control_hz, cameras=tuple(config.cameras),
                   image_size=(config.image_height, config.image_width), state_names=STATE_NAMES,
-                  action_names=STATE_NAMES)
+                  action_names=STATE_NAMES, keypoint_names=tuple(config.episode_task().garment.keypoints()))
 
 
 def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, round_number: int = 0,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -130,6 +130,8 @@ def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: in
     from hgdagger.rounds import save_evaluation, training_seeds
 
     controller = PolicyController(checkpoint, commit=commit)  # a bad commit is refused before any episode
+    if controller.policy.cfg.lane == "state":
+        config = replace(config, cameras=())  # it sees no camera: render none
     summary = evaluate(config, lambda: controller, episodes, seed, perturb, progress=progress)
     result = evaluation_record(str(checkpoint), config, seed, perturb, summary, commit=controller.commit)
     result["seeds_in_training"] = len(training_seeds(Path(checkpoint)) & set(range(seed, seed + episodes)))

@@ -21,12 +21,13 @@ import shutil
 import time
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
+from hgdagger.operators.discrepancy import GATES, DiscrepancyConfig
 from hgdagger.report import baseline_report, report_conditions, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
@@ -42,6 +43,9 @@ from hgdagger.rounds import (
 from hgdagger.scene import SceneConfig
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json, write_json
+
+CHAIN_SEEDS = 1000  # chain k demonstrates from seed + 1000 k and collects round r from 10,000 r + 1000 k
+MAX_CHAINS = 5  # chain 4's demonstrations end before the held-out seeds start at 5000
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,19 +66,28 @@ class ExperimentConfig:
     baseline: bool = True
     image_size: tuple[int, int] = (240, 320)
     time_limit: float | None = None  # s per episode; None: the task's own
+    preset: str = "tiny"  # the policy; 'state' is the low-dimensional lane, run without rendering any camera
+    gate: str = "failure"  # the simulated operator's gate (collect.simulated_operator)
+    calibration_episodes: int = 10  # the discrepancy gate's round-0 rollouts that set its threshold
+    chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
 
     def __post_init__(self) -> None:
         counts = ("rounds", "demo_episodes", "episodes_per_round", "bc_steps", "round_steps", "batch_size",
-                  "draws", "eval_episodes")
+                  "draws", "eval_episodes", "calibration_episodes")
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
         if self.intervention_weight <= 0 or self.failed_weight < 0 or min(self.seed, self.eval_seed) < 0:
             raise UsageError("experiment: the intervention weight must be positive, the failed weight and seeds "
                              "non-negative.")
+        if self.gate not in GATES:
+            raise UsageError(f"unknown gate {self.gate!r}; valid: {', '.join(GATES)}.")
+        if not 0 <= self.chain < MAX_CHAINS or max(self.demo_episodes, self.episodes_per_round) > CHAIN_SEEDS:
+            raise UsageError(f"experiment: at most {MAX_CHAINS} chains of at most {CHAIN_SEEDS} episodes a round.")
         held = self.held_out()
-        planned = {"the demonstrations": range(self.seed, self.seed + self.demo_episodes)}
-        planned |= {f"round {r}'s collection": range(collection_seed(r), collection_seed(r) + self.episodes_per_round)
+        planned = {"the demonstrations": range(self.demo_seed(), self.demo_seed() + self.demo_episodes)}
+        planned |= {f"round {r}'s collection": range(self.collection_seed(r),
+                                                      self.collection_seed(r) + self.episodes_per_round)
                     for r in range(1, self.rounds + 1)}
         for what, seeds in planned.items():
             if max(seeds.start, held.start) < min(seeds.stop, held.stop):
@@ -82,7 +95,14 @@ class ExperimentConfig:
                                  f"({seeds.start}-{seeds.stop - 1}); choose an --eval-seed outside them.")
 
     def held_out(self) -> range:
+        """The evaluation seeds: the same for every chain, so that chains pool seed by seed."""
         return range(self.eval_seed, self.eval_seed + self.eval_episodes)
+
+    def demo_seed(self) -> int:
+        return self.seed + CHAIN_SEEDS * self.chain
+
+    def collection_seed(self, r: int) -> int:
+        return collection_seed(r) + CHAIN_SEEDS * self.chain
 
 
 def _check_held_out(cfg: ExperimentConfig) -> None:
@@ -179,7 +199,7 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         say(f"baseline: the chain's demonstrations copied into {bc}")
         chain = Dataset.open(cfg.dataset)
         Dataset.open_or_create(bc, chain.schema).copy_round(chain, 0)
-    seed, held = cfg.seed + Dataset.open(bc).info(0).episodes, cfg.held_out()
+    seed, held = cfg.demo_seed() + Dataset.open(bc).info(0).episodes, cfg.held_out()
     while Dataset.open(bc).info(0).frames < frames:
         seed = held.stop if seed in held else seed
         with log.timed("bc", "collect"):  # one more expert episode (seeds continue after the demonstrations)
@@ -195,16 +215,62 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         with log.timed("bc", "train"):
             train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
                             parent=round_checkpoint(cfg.dataset, 0), failed_weight=cfg.failed_weight, draws=cfg.draws,
-                            resume=interrupted(out))
+                            resume=interrupted(out), seed=cfg.chain)
     _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
-def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
+def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, say) -> DiscrepancyConfig | None:
+    """The discrepancy gate calibrated on the chain's round-0 policy (kept beside its checkpoint), or None for
+    the failure gate."""
+    if cfg.gate != "discrepancy":
+        return None
+    from hgdagger.operators.discrepancy import calibrate_threshold
+    from hgdagger.policy_controller import PolicyController
+
+    kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
+    if not kept.exists():
+        say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
+            "demonstrations' seeds")
+        with log.timed(0, "calibrate"):
+            found = calibrate_threshold(PolicyController(round_checkpoint(cfg.dataset, 0)), scene,
+                                        cfg.calibration_episodes, cfg.demo_seed())
+        write_json(kept, found)
+    return DiscrepancyConfig(threshold=read_json(kept, "gate calibration")["threshold"])
+
+
+def scene_for(cfg: ExperimentConfig) -> SceneConfig:
+    """The experiment's scene: the state lane renders no camera (it sees none)."""
+    from policy import PolicyConfigError, get_preset  # torch (seconds): only once the input is checked
+
+    try:
+        lane = get_preset(cfg.preset).lane
+    except PolicyConfigError as e:
+        raise UsageError(str(e)) from None
     h, w = cfg.image_size
-    scene = SceneConfig(image_height=h, image_width=w, time_limit=cfg.time_limit)
+    return SceneConfig(image_height=h, image_width=w, time_limit=cfg.time_limit,
+                       **({"cameras": ()} if lane == "state" else {}))
+
+
+def run_chains(cfg: ExperimentConfig, chains: int, say: Callable[[str], None] = print) -> dict:
+    """`chains` independent chains of `cfg` (chain k into <dataset>-chain<k>, with its own seeds and BC
+    baseline), then their joint report in reports/<dataset>/ (hgdagger/chains.py)."""
+    from hgdagger.chains import chain_path, chains_report, write_chains_report
+
+    start = time.perf_counter()
+    configs = [replace(cfg, dataset=chain_path(cfg.dataset, k), chain=k) for k in range(chains)]  # all checked
+    for k, chain in enumerate(configs):
+        say(f"chain {k} of {chains}: {chain.dataset}")
+        run_experiment(chain, say)
+    report = chains_report(cfg.dataset, chains)
+    files = write_chains_report(report, report_root(cfg.dataset))
+    return {**report, "files": {k: str(v) for k, v in files.items()}, "wall_seconds": time.perf_counter() - start}
+
+
+def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) -> dict:
     path = cfg.dataset
     start = time.perf_counter()
     _check_held_out(cfg)
+    scene = scene_for(cfg)
     from hgdagger.collect import collect  # torch (seconds): imported once the input is checked
 
     log = PhaseLog(report_root(path) / "phases.json")
@@ -212,15 +278,17 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     if ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
         with log.timed(0, "collect"):
-            record_demos(path, scene, cfg.demo_episodes, cfg.seed)
+            record_demos(path, scene, cfg.demo_episodes, cfg.demo_seed())
+    gate = None
     for r in range(cfg.rounds + 1):
         ds = Dataset.open(path)
         if r > 0 and (r not in ds.rounds() or ds.info(r).status == "open"):
             say(f"round {r}: collecting {cfg.episodes_per_round} episodes with the round {r - 1} policy")
             done = ds.info(r).episodes if r in ds.rounds() else 0
-            if done < cfg.episodes_per_round:  # seeds from collection_seed(r), after those already run
+            if done < cfg.episodes_per_round:  # seeds from the chain's collection seed, after those already run
                 with log.timed(r, "collect"):
-                    got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done)
+                    got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
+                                  seed=cfg.collection_seed(r) + done, gate=cfg.gate, discrepancy=gate)
                 log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "per_episode")})
         out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
         if finished(out):
@@ -232,13 +300,16 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             else:
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
-                    aggregate(path, r, steps=steps, batch_size=cfg.batch_size,
+                    aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
                               intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
-                              draws=cfg.draws)
+                              draws=cfg.draws, seed=cfg.chain)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
+        if r == 0:
+            gate = _gate_threshold(cfg, scene, log, say)
     conditions = report_conditions(path)  # of the rounds' checkpoints: the baseline's evaluation adds none
     rows = round_report(path, conditions)
-    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds}
+    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds,
+              "gate_threshold": None if gate is None else gate.threshold}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
         _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, log, say)

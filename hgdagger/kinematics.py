@@ -1,6 +1,8 @@
-"""Inverse kinematics for both arms: pinch-point targets -> 14 joint targets (mink, on an arms-only model).
+"""Kinematics for both arms on an arms-only model: inverse (pinch-point targets -> 14 joint targets, mink) and
+forward (14 joint values -> the two pinch points).
 
-Used by the scripted expert and by the browser operator's gizmos. The model is the scene's MJCF without
+IK is used by the scripted expert and by the browser operator's gizmos; FK by the discrepancy gate and the
+UI's drawing of the policy's plan. The model is the scene's MJCF without
 the cloth, so the solve costs well under a millisecond per tick. Targets below the table are lifted to
 `MIN_HEIGHT`, and joint limits are enforced by mink's configuration limit.
 """
@@ -98,3 +100,26 @@ class BimanualIK:
         return np.concatenate(
             [q[:6], [openings.get("left", 1.0)], q[6:], [openings.get("right", 1.0)]]
         )
+
+
+class PinchPoints:
+    """Forward kinematics: where each gripper's pinch point is for 14 joint values (e.g. a commanded action)."""
+
+    def __init__(self, config: SceneConfig | None = None) -> None:
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(config or SceneConfig(), None))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.qadr = np.array([m.jnt_qposadr[m.joint(f"vx300s_{s}/{j}").id] for s in ARMS for j in ARM_JOINTS])
+        self.site = {arm: m.site(f"{arm}_pinch").id for arm in ARMS}
+
+    def __call__(self, q14: np.ndarray) -> dict[str, np.ndarray]:
+        """arm -> (3,) world position of its pinch point for the joint values `q14` (grippers ignored)."""
+        q14 = np.asarray(q14, dtype=np.float64)
+        self.data.qpos[self.qadr] = np.concatenate([q14[0:6], q14[7:13]])
+        mujoco.mj_kinematics(self.model, self.data)
+        return {arm: self.data.site_xpos[i].copy() for arm, i in self.site.items()}
+
+    def path(self, actions: np.ndarray) -> dict[str, np.ndarray]:
+        """arm -> (T, 3) pinch points along a chunk of actions (T, 14)."""
+        points = [self(a) for a in actions]
+        return {arm: np.stack([p[arm] for p in points]) for arm in ARMS}

@@ -1,4 +1,5 @@
-"""A trained checkpoint as a controller: action chunks from the cameras, run through the ChunkExecutor.
+"""A trained checkpoint as a controller: action chunks from the cameras (or, in the state lane, the joint state
+and garment keypoints), run through the ChunkExecutor.
 
 Headless evaluation is not real time, so it runs in the executor's `sync` mode: a new chunk every
 `replan_every` (5) ticks from the current observation, rendered only when a chunk is requested, whose first
@@ -69,13 +70,14 @@ class PolicyController:
 
     def _infer(self, obs: Observation, committed: np.ndarray | None) -> np.ndarray:
         cfg = self.policy.cfg
-        images = torch.from_numpy(np.stack([obs.images[c] for c in cfg.cameras])[None])
+        observation = torch.from_numpy(np.stack([obs.images[c] for c in cfg.cameras])[None] if cfg.lane == "image"
+                                       else obs.keypoints.astype(np.float32).reshape(1, -1))
         state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
         prefix = None if committed is None else torch.from_numpy(committed.astype(np.float32))[None]
         self.chunk_times.append(float(obs.t))
         with self._infer_lock, torch.no_grad():
             noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=self.generator)
-            chunk = sample_actions(self.policy, images, [obs.instruction], state, committed=prefix, noise=noise)
+            chunk = sample_actions(self.policy, observation, [obs.instruction], state, committed=prefix, noise=noise)
         return chunk[0].numpy().astype(np.float64)
 
     def reset(self, scene: FoldingScene) -> None:

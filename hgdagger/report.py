@@ -31,6 +31,7 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
     and how soon the operator had to step in on the policy. They are None for a round of demonstrations.
     """
     steps, human = np.asarray(table["steps"]), np.asarray(table["human_steps"])
+    folded = np.asarray(table["success"], dtype=bool)
     takeovers, first = np.asarray(table["takeovers"]), np.asarray(table["first_takeover_step"])
     demo = (first == 0) & (human == steps)
     gated, n = ~demo, len(steps)
@@ -48,6 +49,9 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
         "rescued": float(np.mean(np.asarray(table["success"])[gated & (takeovers > 0)]))
         if (gated & (takeovers > 0)).any() else None,
         "success_rate": float(np.mean(table["success"])) if n else None,
+        # of the operator's frames (demonstrations aside), the share from episodes that folded in the end:
+        # corrections that led somewhere, rather than recoveries of a fold that was lost anyway
+        "folded_share": float(human[gated & folded].sum() / human[gated].sum()) if human[gated].sum() else None,
     }
 
 
@@ -163,32 +167,51 @@ def table_rows(rows: list[dict], baseline: dict | None) -> list[dict]:
     return [*rows, {**dict.fromkeys(rows[0]), **{k: v for k, v in baseline.items() if k in rows[0]}, "round": "BC"}]
 
 
-def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]:
+PLOT_SIZE = (4.8, 3.6)  # inches: every plot of a report page, drawn at one size and shown at one width
+
+
+def figure():
+    """A new plot in the report's one size and style (Agg backend, light grid, integer rounds)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
+
+    fig, ax = plt.subplots(figsize=PLOT_SIZE, layout="constrained")
+    ax.grid(alpha=0.3)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    return fig, ax
+
+
+def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]:
+    import matplotlib.pyplot as plt
 
     files = {}
     dagger = [r for r in rows if r["round"] >= 1 and r["intervention_rate"] is not None]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot([r["round"] for r in dagger], [100 * r["intervention_rate"] for r in dagger], "o-", color="#c62828")
-    ax[0].set(xlabel="round", ylabel="intervention rate (%)", title="human steps / all steps", ylim=(0, 100))
-    ax[1].plot([r["round"] for r in dagger], [r["takeovers_per_episode"] for r in dagger], "o-", color="#6a1b9a",
-               label="takeovers / episode")
-    ax[1].plot([r["round"] for r in dagger], [r["episodes_with_takeover"] for r in dagger], "s--", color="#ef6c00",
-               label="share of episodes with one")
-    ax[1].set(xlabel="round", title="takeovers")
-    ax[1].legend(fontsize=8)
-    for a in ax:
-        a.grid(alpha=0.3)
-        a.set_xticks([r["round"] for r in dagger])
-    fig.tight_layout()
+    fig, ax = figure()
+    ax.plot([r["round"] for r in dagger], [100 * r["intervention_rate"] for r in dagger], "o-", color="#c62828",
+            label="intervention rate")
+    shared = [r for r in dagger if r["folded_share"] is not None]
+    ax.plot([r["round"] for r in shared], [100 * r["folded_share"] for r in shared], "s--", color="#ef6c00",
+            label="its frames from folded episodes")
+    ax.set(xlabel="round", ylabel="%", title="human steps / all steps", ylim=(0, 100))
+    ax.legend(fontsize=8)
     files["intervention"] = out / "intervention.png"
     fig.savefig(files["intervention"], dpi=120)
     plt.close(fig)
+    fig, ax = figure()
+    ax.plot([r["round"] for r in dagger], [r["takeovers_per_episode"] for r in dagger], "o-", color="#6a1b9a",
+            label="takeovers / episode")
+    ax.plot([r["round"] for r in dagger], [r["episodes_with_takeover"] for r in dagger], "s--", color="#ef6c00",
+            label="share of episodes with one")
+    ax.set(xlabel="round", title="takeovers")
+    ax.legend(fontsize=8)
+    files["takeovers"] = out / "takeovers.png"
+    fig.savefig(files["takeovers"], dpi=120)
+    plt.close(fig)
     evaluated = [r for r in rows if r["autonomous_success"] is not None]
-    fig, ax = plt.subplots(figsize=(4.6, 3.4))
+    fig, ax = figure()
     success = np.array([100 * r["autonomous_success"] for r in evaluated])
     interval = np.array([[100 * v for v in r["autonomous_ci"]] for r in evaluated]).reshape(-1, 2)
     ax.errorbar([r["round"] for r in evaluated], success, yerr=np.abs(interval.T - success), fmt="o-",
@@ -201,10 +224,7 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
                    label=f"BC baseline success ({baseline['frames']:,} frames)")
         ax.axhspan(*(100 * v for v in baseline["autonomous_ci"]), color="#455a64", alpha=0.12, linewidth=0)
     ax.set(xlabel="checkpoint of round", ylabel="%", ylim=(-5, 105), title="policy alone")
-    ax.set_xticks([r["round"] for r in evaluated])
     ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
     files["success"] = out / "success.png"
     fig.savefig(files["success"], dpi=120)
     plt.close(fig)
@@ -215,6 +235,7 @@ SUCCESS_FORMAT = "{:.0%} ({autonomous_folded}/{eval_episodes})"  # a success alo
 COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", "frames", "{}"),
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
            ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"), ("rescued", "rescued", "{:.0%}"),
+           ("folded_share", "human frames folded", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
            ("autonomous_success", "autonomous success", SUCCESS_FORMAT),
            ("autonomous_progress", "fold progress", "{:.2f}"),
@@ -251,7 +272,7 @@ def write_report(path: Path, rows: list[dict], out: Path, baseline: dict | None 
     page = io.StringIO()
     page.write(f"<!doctype html><html><head><meta charset='utf-8'><title>hgdagger report: {html.escape(str(path))}"
                "</title><style>body{font:14px sans-serif;margin:24px}table{border-collapse:collapse}"
-               "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}img{max-width:48%;margin:8px}</style>"
+               "td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}img{width:32%;margin:4px}</style>"
                f"</head><body><h1>{html.escape(str(path))}</h1><table><tr>{head}</tr>{body}</table>{pairs}{images}"
                "<p>Round n's intervention figures are its episodes, collected with the round n-1 checkpoint; "
                "its autonomous success is `hgdagger eval` of the round-n checkpoint (trained on rounds 0..n), drawn "

@@ -76,6 +76,7 @@ class Session:
         self.gate = False
         self.next_seed = seed
         self.frame: Observation | None = None  # the last rendered observation (camera feeds)
+        self.last_action: np.ndarray | None = None  # the action the last tick executed
         self.last_info: StepInfo | None = None
         self.last_episode = ""
         self.results: list[dict] = []
@@ -175,6 +176,7 @@ class Session:
             observe()
         if self.recorder is not None:
             self.recorder.add_step(obs if self.gate else None, action, self.gate)
+        self.last_action = action
         self._steps += 1
         self._human_steps += int(self.gate)
         if obs is not None:

@@ -21,35 +21,58 @@ from policy.checkpoint import load_checkpoint
 from policy.train import TrainConfig, train
 
 
-def normalisation(ds: Dataset, rounds: list[int]) -> tuple[np.ndarray, ...]:
-    """Mean and std of states and actions over the committed frames of `rounds`."""
-    states = np.concatenate([ds.reader(n).read("observation.state") for n in rounds])
-    actions = np.concatenate([ds.reader(n).read("action") for n in rounds])
-    return states.mean(0), states.std(0), actions.mean(0), actions.std(0)
+def normalisation(ds: Dataset, rounds: list[int], keypoints: bool = False) -> tuple[np.ndarray, ...]:
+    """Mean and std of states and actions (and, with `keypoints`, of the keypoints) over the committed frames
+    of `rounds`, in the order VLAPolicy.set_normalisation takes them."""
+    names = ["observation.state", "action"] + (["observation.keypoints"] if keypoints else [])
+    stats = []
+    for name in names:
+        values = np.concatenate([ds.reader(n).read(name) for n in rounds])
+        stats += [values.mean(0), values.std(0)]
+    return tuple(stats)
 
 
-def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cameras: tuple[str, ...]) -> Iterator[dict]:
-    """Endless training batches in the trainer's format."""
+def check_lane(cfg: PolicyConfig, ds: Dataset, where: Path) -> None:
+    """Refuse a dataset that lacks what the policy's lane observes (one line that says how to mend it)."""
+    if cfg.lane == "state":
+        if len(ds.schema.keypoint_names) != cfg.keypoints:
+            raise UsageError(f"the state-lane policy needs {cfg.keypoints} garment keypoints per frame; {where} "
+                             f"holds {len(ds.schema.keypoint_names)} (recorded before keypoints were); record a "
+                             "new dataset, or train the image lane (--preset tiny).")
+        return
+    if not ds.schema.cameras:
+        raise UsageError(f"{where} was recorded without cameras (a state-lane collection); the image policy "
+                         "needs them: train it with --preset state, or record with the cameras on.")
+    cameras = tuple(c for c in cfg.cameras if c in ds.schema.cameras)
+    if cameras != cfg.cameras:
+        raise UsageError(f"the policy needs cameras {cfg.cameras}; {where} has {ds.schema.cameras}.")
+
+
+def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cfg: PolicyConfig) -> Iterator[dict]:
+    """Endless training batches in the trainer's format, with the observation of the policy's lane."""
     tasks_of = {n: r.segments() for n, r in sampler.readers.items()}
     while True:
-        b = sampler.sample(batch_size)
+        b = sampler.sample(batch_size, images=cfg.lane == "image")
         instructions = []
         for n, t in zip(b.round, b.frame, strict=True):
             segs = tasks_of[int(n)]
             ends = sampler.readers[int(n)].segment_ends()
             task = int(segs[int(np.searchsorted(ends, t, side="right")), 4])
             instructions.append(tasks[task] if task < len(tasks) else "")
-        yield {"images": torch.from_numpy(np.stack([b.images[c] for c in cameras], axis=1)),
-               "instructions": instructions, "state": torch.from_numpy(b.state.astype(np.float32)),
+        observation = np.stack([b.images[c] for c in cfg.cameras], axis=1) if cfg.lane == "image" else \
+            b.keypoints.astype(np.float32)
+        yield {"observation": torch.from_numpy(observation), "instructions": instructions,
+               "state": torch.from_numpy(b.state.astype(np.float32)),
                "actions": torch.from_numpy(b.actions.astype(np.float32)), "valid": torch.from_numpy(b.mask)}
 
 
 def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "tiny", steps: int = 1000,
                     batch_size: int = 8, lr: float = 3e-4, parent: Path | None = None,
                     weights: dict[int, float] | None = None, failed_weight: float = 1.0, resume: bool = False,
-                    draws: int = 1, progress: Callable[[int, float], None] | None = None) -> dict:
+                    draws: int = 1, seed: int = 0, progress: Callable[[int, float], None] | None = None) -> dict:
     """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage.
-    `weights` and `failed_weight` are the sampler's (ChunkSampler)."""
+    `weights` and `failed_weight` are the sampler's (ChunkSampler); `seed` draws the initial weights, the
+    samples and the flow noise (0 as before it was settable)."""
     ds = Dataset.open(dataset)
     for n in rounds:
         ds.info(n)  # an unknown round is refused here; empty ones add nothing (the sampler needs some frames)
@@ -63,24 +86,22 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
             cfg: PolicyConfig = policy.cfg
         else:
             cfg = get_preset(preset)
-            torch.manual_seed(0)
+            torch.manual_seed(seed)
             policy = VLAPolicy(cfg)
-            policy.set_normalisation(*normalisation(ds, rounds))
+            policy.set_normalisation(*normalisation(ds, rounds, keypoints=cfg.lane == "state"))
     except PolicyConfigError as e:
         raise UsageError(str(e)) from None
-    cameras = tuple(c for c in cfg.cameras if c in ds.schema.cameras)
-    if cameras != cfg.cameras:
-        raise UsageError(f"the policy needs cameras {cfg.cameras}; {dataset} has {ds.schema.cameras}.")
+    check_lane(cfg, ds, dataset)
     # Under torchrun each rank draws its own samples (its shard of the stream).
-    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights, seed=int(os.environ.get("RANK", "0")),
-                           failed_weight=failed_weight)
+    sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights,
+                           seed=1000 * seed + int(os.environ.get("RANK", "0")), failed_weight=failed_weight)
     lineage = {"dataset": str(dataset), "rounds": {str(n): ds.info(n).hash for n in rounds},
                "parent": str(parent) if parent else None, "preset": cfg.name, "batch_size": batch_size,
                "frames": len(sampler), "weights": weights,
-               "failed_weight": failed_weight, "started": time.time()}
-    losses = train(policy, batches(sampler, ds.schema.tasks, batch_size, cameras),
+               "failed_weight": failed_weight, "seed": seed, "started": time.time()}
+    losses = train(policy, batches(sampler, ds.schema.tasks, batch_size, cfg),
                    TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5),
-                               draws=draws),
+                               draws=draws, seed=seed),
                    out=out, resume=resume, lineage=lineage, progress=progress)
     return {"checkpoint": str(out), "steps": len(losses), "first_loss": losses[0], "last_loss": losses[-1],
             "frames": len(sampler), "rounds": rounds}
@@ -93,9 +114,11 @@ def untrained_checkpoint(out: Path, preset: str = "tiny") -> Path:
     from policy.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
-    policy = VLAPolicy(get_preset(preset))
+    cfg = get_preset(preset)
+    policy = VLAPolicy(cfg)
     mean = HOME.copy()
     mean[list(GRIPPER_INDEX.values())] = 0.9
-    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05))
+    points = 3 * cfg.keypoints
+    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05), np.zeros(points), np.full(points, 0.1))
     save_checkpoint(policy, out)
     return out

@@ -35,12 +35,19 @@ class BackboneConfig:
                 raise PolicyConfigError(f"image_size {self.image_size} must be a multiple of 2 x patch_size.")
 
 
+LANES = ("image", "state")
+
+
 @dataclass(frozen=True, kw_only=True)
 class PolicyConfig:
     """horizon H: actions per chunk; expert: 'pruned' keeps every other LLM layer (paper Sec. 3.2), 'full' all.
 
     rtc_max_delay: training-time RTC draws the committed prefix length d uniformly from 0..rtc_max_delay
     (paper Sec. 3.3); it must stay below the horizon.
+
+    lane: 'image' conditions on the cameras and the instruction through the Qwen3-VL backbone; 'state' on the
+    joint state and `keypoints` garment keypoint positions (privileged simulator state) through a small
+    decoder of the backbone's text structure, for experiments on a CPU. Both feed the same action expert.
     """
 
     name: str = "tiny"
@@ -54,8 +61,16 @@ class PolicyConfig:
     rtc_max_delay: int = 20
     cameras: tuple[str, ...] = ("top", "left_wrist", "right_wrist")
     max_text_tokens: int = 48
+    lane: str = "image"
+    keypoints: int = 0
 
     def __post_init__(self) -> None:
+        if self.lane not in LANES:
+            raise PolicyConfigError(f"lane must be one of {', '.join(LANES)}, not {self.lane!r}.")
+        if self.lane == "state" and (self.keypoints < 1 or self.cameras or self.backbone.path is not None):
+            raise PolicyConfigError("the state lane needs keypoints >= 1, no cameras and no backbone weights.")
+        if self.lane == "image" and (self.keypoints or not self.cameras):
+            raise PolicyConfigError("the image lane needs cameras and takes no keypoints.")
         if self.expert not in ("pruned", "full"):
             raise PolicyConfigError(f"expert must be 'pruned' or 'full', not {self.expert!r}.")
         if not 0 <= self.rtc_max_delay < self.horizon:
@@ -71,6 +86,8 @@ class PolicyConfig:
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(),
+    # The low-dimensional lane: the same expert on the joint state and nine towel keypoints (docs/policy.md).
+    "state": PolicyConfig(name="state", lane="state", keypoints=9, cameras=()),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),

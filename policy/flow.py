@@ -36,13 +36,13 @@ def sample_delay(batch: int, max_delay: int, device=None) -> torch.Tensor:
     return torch.randint(0, max_delay + 1, (batch,), device=device)
 
 
-def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], state: torch.Tensor,
+def flow_loss(policy: VLAPolicy, observation: torch.Tensor, instructions: list[str], state: torch.Tensor,
               actions: torch.Tensor, valid: torch.Tensor, delay: torch.Tensor, noise: torch.Tensor | None = None,
               t: torch.Tensor | None = None, net=None, draws: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean squared velocity error over the postfix tokens that are real (not padding).
 
-    images (B, V, h, w, 3) uint8; state (B, S) and actions (B, H, A) in physical units; valid (B, H) bool;
-    delay (B,) prefix lengths. `net` runs the forward pass (default: the policy itself; the trainer passes
+    observation: the lane's input (VLAPolicy); state (B, S) and actions (B, H, A) in physical units; valid
+    (B, H) bool; delay (B,) prefix lengths. `net` runs the forward pass (default: the policy itself; the trainer passes
     its DistributedDataParallel wrapper). `draws` > 1 takes that many noise/time draws per example from one
     backbone pass (the backbone is most of a step's cost); `noise` and `t` are then (B * draws, ...), each
     example's draws in a row. Returns (loss, per-token loss (B * draws, H), zero on prefix and padding).
@@ -56,14 +56,14 @@ def flow_loss(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], 
     t = sample_time(bsz, device=a.device) if t is None else t
     times = token_times(t, delay, horizon)
     x = times[..., None] * eps + (1 - times[..., None]) * a
-    v = (net or policy)(images, instructions, s, x, times)
+    v = (net or policy)(observation, instructions, s, x, times)
     weight = (valid & (torch.arange(horizon, device=a.device)[None] >= delay[:, None])).float()
     per_token = ((v - (eps - a)) ** 2).mean(-1) * weight
     return per_token.sum() / weight.sum().clamp_min(1.0), per_token
 
 
 @torch.no_grad()
-def sample_actions(policy: VLAPolicy, images: torch.Tensor, instructions: list[str], state: torch.Tensor,
+def sample_actions(policy: VLAPolicy, observation: torch.Tensor, instructions: list[str], state: torch.Tensor,
                    committed: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
     """An action chunk (B, H, A) in physical units; its first d = committed.shape[1] actions are `committed`."""
     cfg = policy.cfg
@@ -76,7 +76,7 @@ def sample_actions(policy: VLAPolicy, images: torch.Tensor, instructions: list[s
     delay = torch.full((bsz,), d, device=state.device)
     if d:
         x[:, :d] = (committed - policy.action_mean) / policy.action_std
-    prefix = policy.backbone(images, instructions)
+    prefix = policy.encode(observation, instructions, s)
     context = policy.expert.context(prefix, s)  # one backbone pass and one context for all steps
     steps = cfg.denoise_steps
     for k in range(steps):

@@ -24,6 +24,7 @@ from torch import nn
 from transformers import Qwen3VLConfig, Qwen3VLModel
 from transformers.models.qwen3_vl.modeling_qwen3_vl import (
     Qwen3VLTextDecoderLayer,
+    Qwen3VLTextModel,
     Qwen3VLTextRMSNorm,
     Qwen3VLTextRotaryEmbedding,
     apply_rotary_pos_emb,
@@ -155,6 +156,36 @@ class Backbone(nn.Module):
                       position_ids.amax(dim=(0, 2)) + 1)
 
 
+class StateEncoder(nn.Module):
+    """The state lane's stand-in for the backbone: one token per garment keypoint (its position, plus a learned
+    embedding of which keypoint it is) and one of the joint state, through a decoder of the tiny backbone's
+    text structure -> the same per-layer K/V prefix the action expert attends to."""
+
+    def __init__(self, cfg: PolicyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.qwen_config = tiny_qwen3vl_config(cfg, ByteTokenizer(max_length=cfg.max_text_tokens))
+        self.model = Qwen3VLTextModel(self.qwen_config.text_config)
+        d = self.text_config.hidden_size
+        self.point_in = nn.Linear(3, d)
+        self.state_in = nn.Linear(cfg.state_dim, d)
+        self.which = nn.Parameter(torch.randn(cfg.keypoints + 1, d) * 0.02)
+
+    @property
+    def text_config(self):
+        return self.qwen_config.text_config
+
+    def forward(self, keypoints: torch.Tensor, state: torch.Tensor) -> Prefix:
+        """Normalised keypoints (B, 3K) and state (B, S) -> the prefix of K + 1 tokens."""
+        bsz = keypoints.shape[0]
+        points = self.point_in(keypoints.reshape(bsz, self.cfg.keypoints, 3))
+        tokens = torch.cat([points, self.state_in(state)[:, None]], dim=1) + self.which
+        mask = torch.ones(bsz, tokens.shape[1], dtype=torch.bool, device=tokens.device)
+        cache = self.model(inputs_embeds=tokens, attention_mask=mask.long(), use_cache=True).past_key_values
+        return Prefix([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers], mask,
+                      torch.full((bsz,), tokens.shape[1], device=tokens.device))
+
+
 def sincos(t: torch.Tensor, dim: int, max_period: float = 4.0) -> torch.Tensor:
     """(B, H) flow times in [0, 1] -> (B, H, dim) sine-cosine features (as in pi0)."""
     half = dim // 2
@@ -218,33 +249,50 @@ class ActionExpert(nn.Module):
 
 
 class VLAPolicy(nn.Module):
-    """Backbone + expert + the normalisation statistics saved with the checkpoint."""
+    """Backbone (or, in the state lane, the state encoder) + expert + the normalisation statistics saved with
+    the checkpoint.
+
+    `observation` is the lane's input: camera images (B, V, h, w, 3) uint8 for the image lane, garment
+    keypoint positions (B, 3K) in metres for the state lane (normalised here, by statistics kept as buffers).
+    """
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.backbone = Backbone(cfg)
+        self.backbone = Backbone(cfg) if cfg.lane == "image" else StateEncoder(cfg)
         self.expert = ActionExpert(cfg, self.backbone.text_config)
         if cfg.init_expert_from_backbone:
             for layer, a in zip(self.expert.layers, self.expert.aligned, strict=True):
                 layer.load_state_dict(self.backbone.model.language_model.layers[a].state_dict())
-        for name, dim in (("state", cfg.state_dim), ("action", cfg.action_dim)):
+        dims = {"state": cfg.state_dim, "action": cfg.action_dim} | ({"keypoints": 3 * cfg.keypoints}
+                                                                    if cfg.lane == "state" else {})
+        for name, dim in dims.items():
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
-    def set_normalisation(self, state_mean, state_std, action_mean, action_std) -> None:
-        for name, value in (("state_mean", state_mean), ("state_std", state_std), ("action_mean", action_mean),
-                            ("action_std", action_std)):
+    def set_normalisation(self, state_mean, state_std, action_mean, action_std, keypoints_mean=None,
+                          keypoints_std=None) -> None:
+        values = {"state_mean": state_mean, "state_std": state_std, "action_mean": action_mean,
+                  "action_std": action_std}
+        if self.cfg.lane == "state":
+            values |= {"keypoints_mean": keypoints_mean, "keypoints_std": keypoints_std}
+        for name, value in values.items():
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32).clamp_min(1e-3)
                                       if name.endswith("std") else torch.as_tensor(value, dtype=torch.float32))
 
-    def forward(self, images: torch.Tensor, instructions: list[str], state: torch.Tensor, actions: torch.Tensor,
+    def encode(self, observation: torch.Tensor, instructions: list[str], state: torch.Tensor) -> Prefix:
+        """The prefix the expert attends to; `state` is normalised already."""
+        if self.cfg.lane == "image":
+            return self.backbone(observation, instructions)
+        return self.backbone((observation.float() - self.keypoints_mean) / self.keypoints_std, state)
+
+    def forward(self, observation: torch.Tensor, instructions: list[str], state: torch.Tensor, actions: torch.Tensor,
                 times: torch.Tensor) -> torch.Tensor:
         """One velocity evaluation from scratch (backbone + expert), normalised units; what training calls.
 
-        With k times as many rows in state/actions/times as images (k noise draws per observation, each
+        With k times as many rows in state/actions/times as observations (k noise draws per observation, each
         example's draws in a row), the backbone runs once per observation and its prefix is repeated k times.
         """
-        prefix = self.backbone(images, instructions)
-        draws = actions.shape[0] // images.shape[0]
+        draws = actions.shape[0] // observation.shape[0]
+        prefix = self.encode(observation, instructions, state[::draws])
         return self.expert(prefix.repeat(draws) if draws > 1 else prefix, state, actions, times)

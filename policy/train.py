@@ -5,8 +5,9 @@ started under `torchrun`.
 A checkpoint's `model.safetensors` holds the averaged weights (what inference and the next round start
 from); the raw weights being optimised travel with the optimiser state, so a resumed run continues exactly.
 
-It takes batches as plain dicts of tensors (`images` (B, V, h, w, 3) uint8, `instructions` list[str],
-`state` (B, S), `actions` (B, H, A), `valid` (B, H) bool), so it knows nothing of where data comes from.
+It takes batches as plain dicts of tensors (`observation`: the lane's input, see VLAPolicy; `instructions`
+list[str], `state` (B, S), `actions` (B, H, A), `valid` (B, H) bool), so it knows nothing of where data
+comes from.
 Under torchrun every rank gets its own batches (its shard) and gradients are averaged, so N ranks with
 batch B/N each train like one process with batch B.
 """
@@ -136,7 +137,7 @@ def train(policy: VLAPolicy, batches: Iterator[dict], cfg: TrainConfig, out: Pat
             if delay is None:
                 delay = sample_delay(batch["actions"].shape[0], policy.cfg.rtc_max_delay, device=device)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16):
-                loss, _ = flow_loss(policy, batch["images"].to(device), batch["instructions"],
+                loss, _ = flow_loss(policy, batch["observation"].to(device), batch["instructions"],
                                     batch["state"].to(device), batch["actions"].to(device),
                                     batch["valid"].to(device), delay.to(device), noise=batch.get("noise"),
                                     t=batch.get("t"), net=model, draws=cfg.draws)

@@ -16,7 +16,7 @@ from policy.train import TrainConfig, distributed, train
 
 def global_batch(n: int = 4) -> dict:
     g = torch.Generator().manual_seed(7)
-    return {"images": torch.randint(0, 256, (n, 3, 32, 48, 3), dtype=torch.uint8, generator=g),
+    return {"observation": torch.randint(0, 256, (n, 3, 32, 48, 3), dtype=torch.uint8, generator=g),
             "instructions": ["fold the towel in half"] * n, "state": torch.randn(n, 14, generator=g),
             "actions": torch.randn(n, 8, 14, generator=g), "valid": torch.ones(n, 8, dtype=torch.bool),
             "noise": torch.randn(n, 8, 14, generator=g), "t": torch.rand(n, generator=g) * 0.9 + 0.05,

@@ -21,13 +21,13 @@ def policy():
 def batch():
     g = torch.Generator().manual_seed(1)
     images = torch.randint(0, 256, (B, 3, 48, 64, 3), dtype=torch.uint8, generator=g)
-    return {"images": images, "instructions": ["fold the towel in half", "fold it"],
+    return {"observation": images, "instructions": ["fold the towel in half", "fold it"],
             "state": torch.randn(B, A, generator=g), "actions": torch.randn(B, H, A, generator=g),
             "valid": torch.ones(B, H, dtype=torch.bool)}
 
 
 def velocity(policy, batch, prefix=None):
-    prefix = prefix or policy.backbone(batch["images"], batch["instructions"])
+    prefix = prefix or policy.backbone(batch["observation"], batch["instructions"])
     x = torch.randn(B, H, A, generator=torch.Generator().manual_seed(2))
     return policy.expert(prefix, batch["state"], x, torch.full((B, H), 0.5)), prefix
 
@@ -88,7 +88,8 @@ def test_several_noise_draws_share_one_backbone_pass_and_equal_the_repeated_batc
 
 def test_inference_returns_the_committed_prefix_exactly(policy, batch):
     committed = batch["actions"][:, :9] * 3.7 + 0.1
-    out = sample_actions(policy.eval(), batch["images"], batch["instructions"], batch["state"], committed=committed)
+    out = sample_actions(policy.eval(), batch["observation"], batch["instructions"], batch["state"],
+                         committed=committed)
     assert out.shape == (B, H, A)
     assert torch.equal(out[:, :9], committed)
     assert torch.isfinite(out).all()
@@ -101,7 +102,7 @@ def test_prefix_time_is_the_same_in_training_and_inference(policy, batch):
         flow_loss(policy, **batch, delay=torch.tensor([6, 6]))
         train_times = seen[-1]
         seen.clear()
-        sample_actions(policy, batch["images"], batch["instructions"], batch["state"],
+        sample_actions(policy, batch["observation"], batch["instructions"], batch["state"],
                        committed=batch["actions"][:, :6])
     finally:
         hook.remove()
@@ -134,7 +135,7 @@ def test_save_then_load_gives_identical_actions(policy, batch, tmp_path):
     save_checkpoint(policy, tmp_path / "ckpt", lineage={"rounds": []})
     loaded = load_checkpoint(tmp_path / "ckpt")
     noise = torch.randn(B, H, A, generator=torch.Generator().manual_seed(5))
-    args = (batch["images"], batch["instructions"], batch["state"])
+    args = (batch["observation"], batch["instructions"], batch["state"])
     a = sample_actions(policy.eval(), *args, noise=noise)
     b = sample_actions(loaded, *args, noise=noise)
     assert torch.equal(a, b)

@@ -9,6 +9,9 @@ over when the policy is off track, for the first of these reasons:
   (the scripted expert never drags them by more than 5 mm; success allows 30 mm);
 - `cloth at the edge`: a cloth vertex is within `edge_margin` of the table's edge (about to leave it).
 
+This is the failure gate (`--gate failure`); the discrepancy gate (discrepancy.py) steps in earlier, on the
+policy's commanded motion, and keeps these rules as its backstop.
+
 Once in control (the expert drives from the robot's current pose, see FoldingExpert.reset), it hands back
 only at a rest point, with neither gripper holding the cloth (the policy is never handed a carry half done):
 after at least `min_control` s as soon as progress has risen by `recover_gain` since the take-over and the
@@ -101,18 +104,36 @@ class ScriptedOperator:
             return "give_up"
         if progress >= self._best + cfg.stall_gain or gate:
             self._best, self._best_at = max(progress, self._best), t  # the clock runs while the policy drives
-        if gate:
-            drift = info.outcome.drift if info is not None else 0.0
-            hands_free = all(scene.held(arm) is None for arm in ARMS)
-            recovered = (progress >= self._progress_at_takeover + cfg.recover_gain and drift <= cfg.drift_limit
-                         and progress < cfg.finish_at)
-            in_control = t - self._control_since
-            if hands_free and (in_control >= cfg.max_control - 1e-9
-                               or (in_control >= cfg.min_control - 1e-9 and recovered)):
-                self.reason = "recovered" if recovered else "time in control"
-                self._empty_since = dict.fromkeys(ARMS)
-                return "release"
+        reason = self._release_reason(scene, info) if gate else self._takeover_reason(scene, info)
+        if reason is None:
             return None
+        self.reason = reason
+        if gate:
+            self._empty_since = dict.fromkeys(ARMS)
+            return "release"
+        return "take_over"
+
+    def _release_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
+        """Why to hand back now (at a rest point, after `min_control` s, once recovered), or None."""
+        cfg, t = self.config, scene.t
+        progress = info.outcome.progress if info is not None else 0.0
+        drift = info.outcome.drift if info is not None else 0.0
+        recovered = (progress >= self._progress_at_takeover + cfg.recover_gain and drift <= cfg.drift_limit
+                     and progress < cfg.finish_at)
+        in_control = t - self._control_since
+        if self.hands_free(scene) and (in_control >= cfg.max_control - 1e-9
+                                       or (in_control >= cfg.min_control - 1e-9 and recovered)):
+            return "recovered" if recovered else "time in control"
+        return None
+
+    @staticmethod
+    def hands_free(scene: FoldingScene) -> bool:
+        """A rest point: neither gripper holds the cloth."""
+        return all(scene.held(arm) is None for arm in ARMS)
+
+    def _takeover_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
+        """The failure rules' reason to take over now (the last that holds), or None."""
+        cfg, t = self.config, scene.t
         reason = None
         for arm in ARMS:
             empty = scene.command[GRIPPER_INDEX[arm]] < CLOSED and scene.held(arm) is None
@@ -129,7 +150,11 @@ class ScriptedOperator:
         m = cfg.edge_margin
         if np.any(np.abs(verts[:, 0]) > hx - m) or np.any(np.abs(verts[:, 1] - TABLE_Y) > hy - m):
             reason = "cloth at the edge"
-        if reason is None:
-            return None
-        self.reason = reason
-        return "take_over"
+        return reason
+
+    # -- watching (the failure rules need no more than the state) ---------------------------------------------
+    def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
+        """Called with the state about to be stepped and who drives it; the failure rules need nothing."""
+
+    def after_tick(self, executed: np.ndarray, gate: bool) -> None:
+        """Called with the action that was executed; the failure rules need nothing."""

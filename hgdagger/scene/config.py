@@ -22,7 +22,7 @@ class SceneConfig:
     task: str = "towel"
     image_height: int = 240
     image_width: int = 320
-    cameras: tuple[str, ...] = CAMERAS
+    cameras: tuple[str, ...] = CAMERAS  # () renders nothing: observations then hold state and keypoints only
     control_hz: float = 50.0
     timestep: float = 0.01  # s per physics step
     solver: str = "Newton"
@@ -41,8 +41,9 @@ class SceneConfig:
             if not 16 <= value <= 2048:
                 raise UsageError(f"{name.replace('_', ' ')} {value} is out of range; use 16..2048 pixels.")
         unknown = [c for c in self.cameras if c not in CAMERAS]
-        if unknown or not self.cameras:
-            raise UsageError(f"unknown camera(s) {unknown}; valid: {', '.join(CAMERAS)}.")
+        if unknown or len(set(self.cameras)) != len(self.cameras):
+            raise UsageError(f"unknown or repeated camera(s) {unknown or list(self.cameras)}; valid: "
+                             f"{', '.join(CAMERAS)} (or none, for the low-dimensional lane).")
         if self.solver not in SOLVERS:
             raise UsageError(f"unknown solver {self.solver!r}; valid: {', '.join(SOLVERS)}.")
         if self.timestep <= 0 or self.control_hz <= 0:

@@ -47,6 +47,15 @@ class Garment:
             raise unknown_name("corner", name, corners)
         return corners[name]
 
+    def keypoints(self) -> dict[str, tuple[int, int]]:
+        """Named grid indices the low-dimensional policy sees: the four corners, the four edge midpoints and
+        the centre, in a fixed order."""
+        nx, ny = self.count
+        mx, my = (nx - 1) // 2, (ny - 1) // 2
+        return {"front_left": (0, 0), "front_right": (nx - 1, 0), "back_left": (0, ny - 1),
+                "back_right": (nx - 1, ny - 1), "front_mid": (mx, 0), "back_mid": (mx, ny - 1),
+                "left_mid": (0, my), "right_mid": (nx - 1, my), "centre": (mx, my)}
+
     def vertex(self, ij: tuple[int, int]) -> int:
         """Flat vertex id of grid index (i, j), as MuJoCo's grid flexcomp numbers them (i major)."""
         i, j = ij

@@ -38,10 +38,13 @@ def opening_to_finger(opening: np.ndarray | float) -> np.ndarray:
 class Observation:
     """One control step's observation.
 
-    images: camera name -> (H, W, 3) uint8; qpos: (14,) float64 in the ALOHA layout; t: seconds since reset.
+    images: camera name -> (H, W, 3) uint8 (none for a scene without cameras); qpos: (14,) float64 in the
+    ALOHA layout; t: seconds since reset; keypoints: (K, 3) float64 positions (m) of the garment's named
+    keypoints (privileged simulator state, for the low-dimensional lane), or None where not observed.
     """
 
     images: dict[str, np.ndarray]
     qpos: np.ndarray
     instruction: str
     t: float
+    keypoints: np.ndarray | None = None

@@ -236,12 +236,21 @@ class FoldingScene:
             return FoldOutcome(False, 0.0, (), 0.0, 0.0, False)
         return fold_outcome(self.task, self.cloth(), self.reference, holding)
 
+    def keypoints(self) -> np.ndarray:
+        """(K, 3) positions (m) of the garment's named keypoints (Garment.keypoints), privileged state."""
+        g = self.task.garment
+        return self.cloth()[[g.vertex(ij) for ij in g.keypoints().values()]]
+
     def observe(self) -> Observation:
+        """The cameras' views (none if the scene has no cameras), the joint state and the keypoints."""
         c = self._require()
-        if c.cameras is None:
-            cfg = self.config
-            c.cameras = Cameras(c.model, cfg.cameras, cfg.image_height, cfg.image_width)
-        return Observation(c.cameras.render(c.data), self.qpos(), self.instruction, self.t)
+        images: dict[str, np.ndarray] = {}
+        if self.config.cameras:
+            if c.cameras is None:
+                cfg = self.config
+                c.cameras = Cameras(c.model, cfg.cameras, cfg.image_height, cfg.image_width)
+            images = c.cameras.render(c.data)
+        return Observation(images, self.qpos(), self.instruction, self.t, self.keypoints())
 
     def close(self) -> None:
         for c in self._compiled.values():

@@ -3,8 +3,10 @@
 Export: one LeRobot episode per gated segment, task = the episode's instruction, with the `intervention`
 flag (bool, shape (1,), as LeRobot's DAgger recorder names it; 1 for intervention rounds, 0 for round-0
 demonstrations) and the segment's origin kept as `round`, `source_episode` and `source_step`.
+The garment keypoints go along as `observation.keypoints` (float32, three numbers a keypoint, named
+`<keypoint>.x|y|z`); a dataset recorded without cameras exports without videos.
 Import: every episode of a LeRobot ALOHA dataset (14-dim state and action) becomes one fully gated
-demonstration episode of round 0.
+demonstration episode of round 0, with its keypoints where it has them in that form.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from hgdagger.store.dataset import Dataset
 from hgdagger.store.recorder import Recorder
 from hgdagger.store.schema import Schema
 
+AXES = ("x", "y", "z")
 CAMERA_ALIASES = {"top": ("top", "cam_high", "high"), "left_wrist": ("left_wrist", "cam_left_wrist"),
                   "right_wrist": ("right_wrist", "cam_right_wrist")}
 
@@ -35,10 +38,20 @@ def _features(schema: Schema) -> dict:
         "source_episode": {"dtype": "int64", "shape": (1,), "names": None},
         "source_step": {"dtype": "int64", "shape": (1,), "names": None},
     }
+    if schema.keypoint_names:
+        feats["observation.keypoints"] = {"dtype": "float32", "shape": (3 * len(schema.keypoint_names),),
+                                          "names": [f"{k}.{axis}" for k in schema.keypoint_names for axis in AXES]}
     for cam in schema.cameras:
         feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": (h, w, 3),
                                               "names": ["height", "width", "channels"]}
     return feats
+
+
+def _keypoint_names(features: dict) -> tuple[str, ...]:
+    """The keypoint names of a LeRobot `observation.keypoints` feature in our form, else ()."""
+    names = (features.get("observation.keypoints") or {}).get("names") or []
+    points = tuple(dict.fromkeys(n.rsplit(".", 1)[0] for n in names))
+    return points if list(names) == [f"{k}.{axis}" for k in points for axis in AXES] else ()
 
 
 def export_lerobot(ds: Dataset, out: Path, rounds: list[int] | None = None,
@@ -71,6 +84,8 @@ def export_lerobot(ds: Dataset, out: Path, rounds: list[int] | None = None,
                     "source_step": np.array([step + i], dtype=np.int64),
                     "task": task,
                 }
+                if schema.keypoint_names:
+                    frame["observation.keypoints"] = data["observation.keypoints"][i]
                 for cam in schema.cameras:
                     frame[f"observation.images.{cam}"] = data[f"observation.images.{cam}"][i]
                 lr.add_frame(frame)
@@ -111,13 +126,15 @@ def import_lerobot(repo: Path, ds_path: Path, progress: Callable[[int], None] | 
     from hgdagger.scene import STATE_NAMES
 
     some = [k for k in feats if k.startswith("observation.images.")]
-    if not some:
-        raise UsageError(f"{repo} has no camera images.")
-    h, w = feats[some[0]]["shape"][:2] if feats[some[0]]["names"][0] == "height" else feats[some[0]]["shape"][1:]
+    points = _keypoint_names(feats)
+    if not some and not points:
+        raise UsageError(f"{repo} has no camera images and no observation.keypoints; there is nothing to observe.")
+    h, w = (feats[some[0]]["shape"][:2] if feats[some[0]]["names"][0] == "height" else feats[some[0]]["shape"][1:]) \
+        if some else (240, 320)
     cams = tuple(c for c in ("top", "left_wrist", "right_wrist")
                  if any(k.removeprefix("observation.images.") in CAMERA_ALIASES[c] for k in some))
-    schema = Schema(fps=float(lr.fps), cameras=cams or ("top",), image_size=(int(h), int(w)),
-                    state_names=STATE_NAMES, action_names=STATE_NAMES)
+    schema = Schema(fps=float(lr.fps), cameras=cams or (("top",) if some else ()), image_size=(int(h), int(w)),
+                    state_names=STATE_NAMES, action_names=STATE_NAMES, keypoint_names=points)
     keys = _camera_keys(feats, schema.cameras)
     ds = Dataset.open_or_create(ds_path, schema)
     if 0 in ds.rounds() and ds.info(0).frames > 0:
@@ -140,7 +157,8 @@ def import_lerobot(repo: Path, ds_path: Path, progress: Callable[[int], None] | 
                         img = np.transpose(img, (1, 2, 0))
                     images[cam] = (np.clip(img, 0, 1) * 255).round().astype(np.uint8) if img.dtype != np.uint8 else img
                 state = np.asarray(item["observation.state"], dtype=np.float32)
-                rec.add_step(Observation(images, state, "", float(item["timestamp"])),
+                keypoints = np.asarray(item["observation.keypoints"], np.float32).reshape(-1, 3) if points else None
+                rec.add_step(Observation(images, state, "", float(item["timestamp"]), keypoints),
                              np.asarray(item["action"], dtype=np.float32), gate=True)
             rec.end_episode(True, len(rows) / lr.fps)
             frames += len(rows)

@@ -56,6 +56,7 @@ class Recorder:
         self.dataset = dataset
         self.writer = dataset.writer(round_number, policy)
         self.cameras = dataset.schema.cameras
+        self.keypoints = bool(dataset.schema.keypoint_names)
         self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self.error: BaseException | None = None
         self.stats = RecorderStats()
@@ -95,6 +96,8 @@ class Recorder:
         if gate:
             frame = {f"observation.images.{c}": observation.images[c] for c in self.cameras}
             frame["observation.state"] = np.asarray(observation.qpos, dtype=np.float32)
+            if self.keypoints:
+                frame["observation.keypoints"] = np.asarray(observation.keypoints, dtype=np.float32).ravel()
             frame["action"] = np.asarray(action, dtype=np.float32)
             frame["episode_index"] = ep.index
             frame["frame_index"] = ep.steps

@@ -1,10 +1,10 @@
 """Training samples: (observation at t, action chunk a[t:t+H], padding mask), never crossing a segment end.
 
-States, actions and the segment index of every committed frame of the chosen rounds are held in memory
-(14 floats each); images are read from zarr on demand (IMAGE_CHUNK frames per decompression, in threads). Per-round
-weights scale how often a round's frames are drawn (e.g. to up-weight intervention rounds), and `failed_weight`
-how often those of episodes that did not fold are (0 leaves them out; an episode cut short by a crash counts
-as not folded).
+States, keypoints, actions and the segment index of every committed frame of the chosen rounds are held
+in memory (a few dozen floats each); images are read from zarr on demand (IMAGE_CHUNK frames per
+decompression, in threads). Per-round weights scale how often a round's frames are drawn (e.g. to up-weight
+intervention rounds), and `failed_weight` how often those of episodes that did not fold are (0 leaves them
+out; an episode cut short by a crash counts as not folded).
 """
 
 from __future__ import annotations
@@ -21,12 +21,13 @@ from hgdagger.store.rounds import RoundReader
 
 @dataclass(frozen=True)
 class Batch:
-    """images: camera -> (B, H, W, 3) uint8; state (B, 14); actions (B, horizon, 14); mask (B, horizon) bool
-    (False where the chunk ran past its segment's end and was padded with the segment's last action);
-    round (B,) and frame (B,) say where each sample came from."""
+    """images: camera -> (B, H, W, 3) uint8; state (B, 14); keypoints (B, 3K) or None (a dataset without
+    them); actions (B, horizon, 14); mask (B, horizon) bool (False where the chunk ran past its segment's end
+    and was padded with the segment's last action); round (B,) and frame (B,) say where each sample came from."""
 
     images: dict[str, np.ndarray]
     state: np.ndarray
+    keypoints: np.ndarray | None
     actions: np.ndarray
     mask: np.ndarray
     round: np.ndarray
@@ -55,12 +56,15 @@ class ChunkSampler:
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="hgdagger-sampler")
         self.readers = {n: dataset.reader(n) for n in rounds}
         self.cameras = dataset.schema.cameras
-        self.state, self.action, self.seg_end = {}, {}, {}
+        self.state, self.keypoints, self.action, self.seg_end = {}, {}, {}, {}
+        has_keypoints = bool(dataset.schema.keypoint_names)
         probs, index = [], []
         for n, r in self.readers.items():
             if r.frames == 0:
                 continue
             self.state[n] = r.read("observation.state")
+            if has_keypoints:
+                self.keypoints[n] = r.read("observation.keypoints")
             self.action[n] = r.read("action")
             ends = r.segment_ends()
             # For every frame, the end (exclusive) of the segment it belongs to.
@@ -102,6 +106,7 @@ class ChunkSampler:
         return Batch(
             images=imgs,
             state=np.stack([self.state[int(n)][int(t)] for n, t in pairs]),
+            keypoints=np.stack([self.keypoints[int(n)][int(t)] for n, t in pairs]) if self.keypoints else None,
             actions=np.stack([c[0] for c in chunks]),
             mask=np.stack([c[1] for c in chunks]),
             round=pairs[:, 0].copy(),

@@ -14,19 +14,23 @@ VERSION = 1
 
 @dataclass(frozen=True, kw_only=True)
 class Schema:
-    """fps: control rate; cameras: names in order; image_size: (H, W); names: the 14 state/action names."""
+    """fps: control rate; cameras: names in order (none: a collection that skipped the cameras, which only the
+    low-dimensional lane can train on); image_size: (H, W); names: the 14 state/action names; keypoint_names:
+    the garment keypoints each frame holds the positions of (x, y, z each; none in datasets recorded before
+    keypoints were)."""
 
     fps: float
     cameras: tuple[str, ...]
     image_size: tuple[int, int]
     state_names: tuple[str, ...]
     action_names: tuple[str, ...]
+    keypoint_names: tuple[str, ...] = ()
     tasks: tuple[str, ...] = field(default=(), compare=False)  # instructions, indexed by task_index
     version: int = VERSION
 
     def __post_init__(self) -> None:
-        if self.fps <= 0 or min(self.image_size) <= 0 or not self.cameras:
-            raise UsageError("schema needs fps > 0, a positive image size and at least one camera.")
+        if self.fps <= 0 or min(self.image_size) <= 0:
+            raise UsageError("schema needs fps > 0 and a positive image size.")
 
     @property
     def features(self) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -39,6 +43,8 @@ class Schema:
             "frame_index": ((), "int32"),
             "timestamp": ((), "float32"),
         }
+        if self.keypoint_names:
+            out["observation.keypoints"] = ((3 * len(self.keypoint_names),), "float32")
         for cam in self.cameras:
             out[f"observation.images.{cam}"] = ((h, w, 3), "uint8")
         return out
@@ -57,13 +63,14 @@ class Schema:
         try:
             return cls(fps=float(d["fps"]), cameras=tuple(d["cameras"]), image_size=tuple(d["image_size"]),
                        state_names=tuple(d["state_names"]), action_names=tuple(d["action_names"]),
-                       tasks=tuple(d.get("tasks", ())), version=int(d["version"]))
+                       keypoint_names=tuple(d.get("keypoint_names", ())), tasks=tuple(d.get("tasks", ())),
+                       version=int(d["version"]))
         except (KeyError, TypeError, ValueError) as e:
             raise UsageError(f"{where} is malformed ({e}); restore it from a backup.") from None
 
     def check_compatible(self, other: Schema, where: Path) -> None:
         """Raise a UsageError naming the first difference between this schema and `other` (tasks may differ)."""
-        for name in ("fps", "cameras", "image_size", "state_names", "action_names", "version"):
+        for name in ("fps", "cameras", "image_size", "state_names", "action_names", "keypoint_names", "version"):
             mine, theirs = getattr(self, name), getattr(other, name)
             if mine != theirs:
                 raise UsageError(f"schema mismatch in {where}: {name} is {mine!r} there but {theirs!r} here; "

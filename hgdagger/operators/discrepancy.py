@@ -1,0 +1,166 @@
+"""The discrepancy gate: a simulated operator that steps in when the policy's commanded motion departs from
+what the expert would do, before any failure shows, as a person watching the arms would.
+
+Discrepancy of two actions (14 joint targets each): over both arms, the largest distance between the pinch
+points they command (forward kinematics) plus `gripper_scale` times the difference of their gripper openings.
+
+- While the policy drives, the scripted expert runs in the shadow every tick on the current state: its action
+  is computed, not executed (it starts from the pose handed to the policy, and its phases follow the real
+  grippers and cloth). The operator takes over once the discrepancy between the policy's action and the
+  shadow's has stayed above `threshold` for `persist` s (reason "discrepancy"). The failure rules of the
+  failure gate (ScriptedOperator) stay as the backstop.
+- In control, the policy keeps planning in the shadow, restarted from the current state every `persist` s,
+  and the operator hands back at a rest point (no gripper holding) after `min_control` s once a whole such
+  window of the policy's proposals stayed within `release_ratio` x threshold of the operator's own commands
+  (hysteresis, as LazyDAgger hands back below a quarter of its takeover threshold); after `max_control` s at
+  the next rest point in any case.
+
+The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the `quantile` of the
+per-tick discrepancy the round-0 policy shows, driving alone from the demonstrations' seeds, over the
+episodes it folded (every episode if it folded none).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from hgdagger.errors import UsageError
+from hgdagger.experts.folding import FoldingExpert
+from hgdagger.kinematics import PinchPoints
+from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
+from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.observation import GRIPPER_INDEX
+from hgdagger.scene.sim import FoldingScene, StepInfo
+
+GATES = ("failure", "discrepancy")
+
+
+@dataclass(frozen=True, kw_only=True)
+class DiscrepancyConfig:
+    """threshold in m (of pinch-point distance; calibrate_threshold sets it), times in s."""
+
+    threshold: float = 0.05
+    persist: float = 0.2
+    release_ratio: float = 0.25
+    gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
+    quantile: float = 0.95
+
+    def __post_init__(self) -> None:
+        if min(self.threshold, self.persist, self.gripper_scale) <= 0:
+            raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
+        if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
+            raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
+
+
+def discrepancy(fk: PinchPoints, a: np.ndarray, b: np.ndarray, gripper_scale: float) -> float:
+    """How far apart two actions command the arms, m (see the module's docstring)."""
+    pa, pb = fk(a), fk(b)
+    return max(float(np.linalg.norm(pa[arm] - pb[arm])) + gripper_scale * abs(float(a[i] - b[i]))
+               for arm, i in GRIPPER_INDEX.items())
+
+
+class DiscrepancyOperator(ScriptedOperator):
+    name = "scripted-discrepancy"
+
+    def __init__(self, config: DiscrepancyConfig | None = None, gating: GatingConfig | None = None,
+                 scene_config: SceneConfig | None = None) -> None:
+        self.gate = config or DiscrepancyConfig()
+        self.shadow = FoldingExpert(scene_config=scene_config)
+        self.fk = PinchPoints(scene_config)
+        super().__init__(gating, scene_config)
+
+    def start_episode(self) -> None:
+        super().start_episode()
+        self._shadow_synced = False
+        self._shadow_action: np.ndarray | None = None
+        self._proposal: np.ndarray | None = None
+        self._above_since: float | None = None
+        self._window_start, self._window_max, self._agreed = 0.0, 0.0, False
+        self.last = 0.0  # the latest tick's discrepancy
+        self._t = 0.0
+
+    def take_control(self, scene: FoldingScene) -> None:
+        super().take_control(scene)
+        self._window_start, self._window_max, self._agreed = scene.t, 0.0, False
+        self._proposal, self._policy_restart = None, True
+
+    def release(self) -> None:
+        super().release()
+        self._shadow_synced, self._above_since = False, None  # the shadow starts again from the handed-back pose
+
+    # -- watching --------------------------------------------------------------------------------------------
+    def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
+        self._t = scene.t
+        if gate:
+            if self._policy_restart:  # plan afresh from the state now: what the policy would do if handed back
+                policy.reset(scene)
+                self._policy_restart = False
+            self._proposal = policy.action(scene)
+            return
+        if not self._shadow_synced:
+            self.shadow.reset(scene)
+            self._shadow_synced = True
+        self._shadow_action = self.shadow.action(scene)
+
+    def after_tick(self, executed: np.ndarray, gate: bool) -> None:
+        other = self._proposal if gate else self._shadow_action
+        if other is None:
+            return
+        self.last = d = discrepancy(self.fk, executed, other, self.gate.gripper_scale)
+        if gate:
+            self._window_max = max(self._window_max, d)
+            if self._t - self._window_start >= self.gate.persist - 1e-9:  # a window of the policy's plan ends
+                self._agreed = self._window_max < self.gate.release_ratio * self.gate.threshold
+                self._window_start, self._window_max, self._policy_restart = self._t, 0.0, True
+        elif d > self.gate.threshold:
+            self._above_since = self._t if self._above_since is None else self._above_since
+        else:
+            self._above_since = None
+
+    # -- judging ---------------------------------------------------------------------------------------------
+    def _takeover_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
+        backstop = super()._takeover_reason(scene, info)
+        if self._above_since is not None and scene.t - self._above_since >= self.gate.persist - 1e-9:
+            return "discrepancy"
+        return backstop
+
+    def _release_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
+        cfg, in_control = self.config, scene.t - self._control_since
+        if not self.hands_free(scene):
+            return None
+        if in_control >= cfg.min_control - 1e-9 and self._agreed:
+            return "policy agrees"
+        return "time in control" if in_control >= cfg.max_control - 1e-9 else None
+
+
+def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
+                        gate: DiscrepancyConfig | None = None) -> dict:
+    """Run `policy` alone for `episodes` episodes from `seed` with the expert in the shadow; returns the
+    threshold (the gate's quantile of the per-tick discrepancy over the folded episodes, else over all) and
+    what it was computed from."""
+    gate = gate or DiscrepancyConfig()
+    scene, shadow, fk = FoldingScene(config), FoldingExpert(scene_config=config), PinchPoints(config)
+    folded, every, folds = [], [], 0
+    try:
+        for k in range(episodes):
+            scene.reset(seed + k)
+            policy.reset(scene)
+            shadow.reset(scene)
+            trace = []
+            while True:
+                expected = shadow.action(scene)
+                action = policy.action(scene)
+                trace.append(discrepancy(fk, action, expected, gate.gripper_scale))
+                info = scene.step(action)
+                if info.done:
+                    break
+            every += trace
+            if info.outcome.success and info.failure is None:
+                folded, folds = folded + trace, folds + 1
+    finally:
+        scene.close()
+    ticks = folded or every
+    return {"threshold": float(np.quantile(ticks, gate.quantile)), "quantile": gate.quantile,
+            "episodes": episodes, "folded": folds, "ticks": len(ticks), "seed": seed}

@@ -1,0 +1,114 @@
+"""The discrepancy gate on the real scene: it steps in when a policy drifts off the expert's path, before the
+failure rules would, leaves the expert alone, and its threshold is calibrated from rollouts."""
+
+import numpy as np
+import pytest
+
+from hgdagger.collect import drive, simulated_operator
+from hgdagger.errors import UsageError
+from hgdagger.experts import FoldingExpert
+from hgdagger.experts.noisy import NoisyExpert
+from hgdagger.kinematics import PinchPoints
+from hgdagger.operators.discrepancy import DiscrepancyConfig, calibrate_threshold, discrepancy
+from hgdagger.scene import FoldingScene, SceneConfig
+from hgdagger.scene.observation import GRIPPER_INDEX, HOME
+from hgdagger.session import Session
+
+CONFIG = SceneConfig(cameras=(), time_limit=12)  # the gates watch state; nothing to render
+
+
+class Drifting:
+    """The expert, with its left waist joint drifting off at 0.2 rad/s from 0.4 s on (until `until` s, if given,
+    after which it is the expert again): the arm heads ever further from where the expert would take it."""
+
+    name = "drifting"
+
+    def __init__(self, until: float = np.inf) -> None:
+        self.expert, self.until = FoldingExpert(scene_config=CONFIG), until
+
+    def reset(self, scene: FoldingScene) -> None:
+        self.expert.reset(scene)
+
+    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
+        action = self.expert.action(scene)
+        if scene.t < self.until:
+            action[0] += 0.2 * max(0.0, scene.t - 0.4)
+        return action
+
+
+@pytest.fixture(scope="module")
+def scene():
+    s = FoldingScene(CONFIG)
+    yield s
+    s.close()
+
+
+def first_takeover(scene, policy, gate: str, threshold: float = 0.03) -> tuple[float, str]:
+    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold))
+    session = Session(scene, policy, operator, seed=3)
+    while not session.gate and not session.results:
+        decision = operator.decide(scene, session.last_info, session.gate)
+        if decision == "take_over":
+            return scene.t, operator.reason
+        operator.before_tick(scene, session.gate, session.policy)
+        session.tick()
+        operator.after_tick(session.last_action, session.gate)
+    raise AssertionError(f"the {gate} gate never took over")
+
+
+def test_the_discrepancy_gate_steps_in_on_a_drifting_policy_before_the_failure_rules(scene):
+    early, reason = first_takeover(scene, Drifting(), "discrepancy")
+    late, backstop = first_takeover(scene, Drifting(), "failure")
+    assert reason == "discrepancy" and backstop != "discrepancy"
+    # 3 cm of departure held for 0.2 s: within about a second of the drift's start, long before a failure shows.
+    assert 0.4 < early < 1.6 and late > early + 1.0, (early, late, backstop)
+
+
+def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):
+    operator = simulated_operator("discrepancy", CONFIG, discrepancy=DiscrepancyConfig(threshold=0.01))
+    session = Session(scene, NoisyExpert(CONFIG, sigma=0.0), operator, seed=4)
+    driven = drive(session, operator, 1)
+    assert driven[0]["takeovers"] == [] and driven[0]["success"]  # the expert's own path: no discrepancy
+    assert operator.last == 0.0
+    # A policy that drifts for a second, then plans as the expert does: taken over, and handed back once its
+    # plans agree with the operator's, with both grippers empty.
+    operator = simulated_operator("discrepancy", CONFIG, discrepancy=DiscrepancyConfig(threshold=0.03))
+    session = Session(scene, Drifting(until=1.4), operator, seed=3)
+    releases = []
+    while not session.results:
+        decision = operator.decide(scene, session.last_info, session.gate)
+        if decision == "take_over":
+            session.take_over()
+        elif decision == "release":
+            releases.append((operator.reason, [scene.held(a) for a in ("left", "right")]))
+            session.release()
+        operator.before_tick(scene, session.gate, session.policy)
+        session.tick()
+        operator.after_tick(session.last_action, session.gate)
+    assert releases and all(held == [None, None] for _, held in releases)
+    assert releases[0][0] == "policy agrees" and session.results[0]["success"]
+
+
+def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():
+    fk = PinchPoints(CONFIG)
+    assert discrepancy(fk, HOME, HOME, 0.1) == 0.0
+    moved = HOME.copy()
+    moved[0] += 0.1  # the left waist turns: its pinch point swings by about r * 0.1 rad
+    radius = np.linalg.norm(fk(HOME)["left"][:2] - np.array([-0.469, 0.5]))
+    assert discrepancy(fk, HOME, moved, 0.1) == pytest.approx(2 * radius * np.sin(0.05), rel=1e-3)
+    shut = HOME.copy()
+    shut[GRIPPER_INDEX["right"]] = 0.0  # open (1) against shut (0): 0.1 m at a scale of 0.1 m per opening
+    assert discrepancy(fk, HOME, shut, 0.1) == pytest.approx(0.1)
+    with pytest.raises(UsageError, match="release_ratio"):
+        DiscrepancyConfig(release_ratio=1.5)
+    with pytest.raises(UsageError, match="unknown gate"):
+        simulated_operator("eager", CONFIG)
+
+
+def test_the_threshold_is_the_quantile_of_the_calibration_rollouts_discrepancy():
+    drifting = calibrate_threshold(Drifting(), SceneConfig(cameras=(), time_limit=3), 1, seed=3,
+                                   gate=DiscrepancyConfig(quantile=0.5))
+    expert = calibrate_threshold(NoisyExpert(CONFIG, sigma=0.0), SceneConfig(cameras=(), time_limit=3), 1, seed=3)
+    assert expert["threshold"] == 0.0 and expert["ticks"] == 150  # 3 s of no departure at all (nothing folded)
+    # Half of the drifting policy's 150 ticks depart further than its median: it grows after 0.4 s.
+    assert drifting["ticks"] == 150 and drifting["threshold"] > 0.01 and drifting["folded"] == 0
