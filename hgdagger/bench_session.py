@@ -5,7 +5,8 @@ trained one) in the RTC executor on its thread, the recorder (the operator takes
 half the steps are written), the 3D mirror and the camera feed sent to one headless Chromium (software
 WebGL, 1280x720). Reported: the real-time factor (simulated / wall seconds, the baseline being real time),
 the control tick's work time, the frames per second each camera image showed in the browser (counted in the page)
-against the rate sent, the server's CPU use and its peak memory.
+against the rate sent, the server's CPU use and its peak memory; all with the policy's plan drawn, after a
+first stretch of half the time without it (`real_time_factor_without_plan`: what drawing it costs).
 """
 
 from __future__ import annotations
@@ -83,12 +84,22 @@ def bench_session(seconds: float = 20.0) -> dict:
             page.wait_for_selector("#hgdagger-control", timeout=120_000)
             time.sleep(2.0)  # let the page settle
             page.evaluate(COUNT_FEED_UPDATES)
+            # The same loop without the policy's plan drawn, then with it: its cost in one run.
+            app.show_plan.value = False
+            time.sleep(1.0)
+            t0, ticks0 = time.perf_counter(), app.ticks
+            time.sleep(seconds / 2)
+            rtf_without_plan = (app.ticks - ticks0) / 50.0 / (time.perf_counter() - t0)
+            app.show_plan.value, redrawn0 = True, app.plan.redrawn
+            time.sleep(1.0)
+            page.evaluate(COUNT_FEED_UPDATES)
             t0, ticks0, frames0, cpu0 = time.perf_counter(), app.ticks, app.frames_sent, _cpu_seconds()
             measure.set()
             time.sleep(seconds)
             wall = time.perf_counter() - t0
             ticks, frames, cpu = app.ticks - ticks0, app.frames_sent - frames0, _cpu_seconds() - cpu0
             shown = page.evaluate("() => window.__feeds")
+            plans = app.plan.redrawn - redrawn0
             browser.close()
     finally:
         done.set()
@@ -101,6 +112,8 @@ def bench_session(seconds: float = 20.0) -> dict:
         "machine": machine(),
         "seconds": round(wall, 2),
         "real_time_factor": ticks / hz / wall,
+        "real_time_factor_without_plan": rtf_without_plan,
+        "plan_redraws_per_s": plans / wall,
         "tick_work_ms_mean": float(work.mean()),
         "tick_work_ms_p99": float(np.percentile(work, 99)),
         "camera_fps_sent": frames / wall,

@@ -508,6 +508,8 @@ def experiment(
     gate: Annotated[str, typer.Option(help=GATE_HELP)] = "failure",
     chains: Annotated[int, typer.Option(min=1, help="Independent chains (own seeds for demonstrations, training "
                                         "and collection; the same held-out seeds), each with its BC baseline.")] = 1,
+    calibration_episodes: Annotated[int, typer.Option(min=1, help="Round-0 rollouts that calibrate the "
+                                                      "discrepancy gate's threshold.")] = 10,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
@@ -517,7 +519,8 @@ def experiment(
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
                            batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
-                           image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate)
+                           image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
+                           calibration_episodes=calibration_episodes)
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chains > 1:
         result = run_chains(cfg, chains, say)

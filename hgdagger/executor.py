@@ -79,6 +79,11 @@ class ChunkExecutor:
             self._chunk, self._pending, self._ready, self._index, self._last = None, None, None, 0, None
             self._arrived.clear()
 
+    def plan(self, ticks: int) -> np.ndarray | None:
+        """The next `ticks` actions as the current chunk plans them (fewer near its end; None without one)."""
+        chunk, i = self._chunk, self._index
+        return None if chunk is None else chunk[min(i, len(chunk) - 1): i + ticks].copy()
+
     def wait_for_chunk(self, timeout: float) -> bool:
         """Block until a requested chunk has arrived (the next `step` takes it); False after `timeout` s.
         For callers that drive time by chunk arrivals rather than by the clock."""

@@ -86,6 +86,7 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
             cfg: PolicyConfig = policy.cfg
         else:
             cfg = get_preset(preset)
+            check_lane(cfg, ds, dataset)  # before its statistics are read from what the dataset may lack
             torch.manual_seed(seed)
             policy = VLAPolicy(cfg)
             policy.set_normalisation(*normalisation(ds, rounds, keypoints=cfg.lane == "state"))

@@ -86,8 +86,11 @@ class PolicyConfig:
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(),
-    # The low-dimensional lane: the same expert on the joint state and nine towel keypoints (docs/policy.md).
-    "state": PolicyConfig(name="state", lane="state", keypoints=9, cameras=()),
+    # The low-dimensional lane: the same kind of expert, half as wide, on the joint state and nine towel
+    # keypoints, sampled in 5 Euler steps: a CPU runs a chain in minutes (docs/policy.md, State lane).
+    "state": PolicyConfig(name="state", lane="state", keypoints=9, cameras=(), denoise_steps=5,
+                          backbone=BackboneConfig(hidden_size=64, heads=2, kv_heads=1, head_dim=32,
+                                                  intermediate_size=128)),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),

@@ -21,6 +21,12 @@ def hgdagger(*args: str, cwd: Path, env: dict | None = None) -> subprocess.Compl
                           timeout=900, cwd=cwd, env=None if env is None else {**os.environ, **env})
 
 
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from a PNG's header."""
+    header = path.read_bytes()[16:24]
+    return int.from_bytes(header[:4], "big"), int.from_bytes(header[4:], "big")
+
+
 def refused(r: subprocess.CompletedProcess, needle: str) -> None:
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
@@ -58,6 +64,8 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
         assert row["takeovers_per_episode"] >= 1 and row["episodes_with_takeover"] > 0
         table = Dataset.open(cwd / "exp").episode_table(row["round"])  # rescued: takeover episodes that folded
         assert row["rescued"] == pytest.approx(table["success"][table["takeovers"] > 0].mean())
+        human = table["human_steps"]  # of the intervention frames, those of episodes that folded in the end
+        assert row["folded_share"] == pytest.approx(human[table["success"]].sum() / human.sum())
         assert row["mean_time_to_first_takeover_s"] is not None
         assert row["completion_time_s"] == 5.0 or row["autonomous_success"] > 0  # failures count as the limit
         assert row["eval_time_limit"] == 5
@@ -71,8 +79,10 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert lineage["parent"].endswith("round_001") and lineage["steps"] == 2 and len(lineage["loss_curve"]) == 2
     assert lineage["failed_weight"] == 0.5
     page = (cwd / result["files"]["html"]).read_text()
-    assert page.count("data:image/png;base64,") == 2 and "intervention rate" in page
+    assert page.count("data:image/png;base64,") == 3 and "intervention rate" in page
     assert (cwd / result["files"]["intervention"]).stat().st_size > 1000
+    sizes = {png_size(cwd / result["files"][k]) for k in ("intervention", "takeovers", "success")}
+    assert len(sizes) == 1, sizes  # every plot of the page at one size
     bc = result["bc_baseline"]
     assert bc["frames"] >= sum(row["frames"] for row in rows) and bc["steps"] == 2 * 2
     bc_lineage = json.loads((cwd / "checkpoints" / "exp-bc" / "round_000" / "lineage.json").read_text())

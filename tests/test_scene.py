@@ -124,6 +124,7 @@ def test_crumple_drops_the_cloth_into_a_non_flat_state():
     [
         ({"image_height": 8}, "image height"),
         ({"cameras": ("front",)}, "unknown camera"),
+        ({"cameras": ("top", "top")}, "name one twice"),
         ({"timestep": 0.003}, "whole number"),
         ({"solver": "PGS"}, "unknown solver"),
     ],

@@ -26,6 +26,7 @@ from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
 from ui.controls import ClientControls
+from ui.plan_view import PlanView
 from ui.roles import OperatorRole
 from ui.scene_view import SceneView
 
@@ -46,6 +47,7 @@ class ServeConfig:
     scene_fps: float = 10.0  # the 3D mirror; without a GPU each of its frames costs the browser most
     executor: str = "rtc"
     train_steps: int = 1000  # of "Close round & train"
+    plan: bool = True  # draw the policy's next second for each arm (a checkbox in the UI turns it off)
 
     def __post_init__(self) -> None:
         for name in ("camera_fps", "scene_fps"):
@@ -86,6 +88,9 @@ class OperatorApp:
             self.server.gui.configure_theme(control_width="large")
             self.server.gui.main_panel.dock_right()
             self.view = SceneView(self.server, self.scene)
+            self.plan = PlanView(self.server, config.scene)
+            self.show_plan = self.server.gui.add_checkbox("Show the policy's plan", initial_value=config.plan,
+                                                          order=9)
             self.server.on_client_connect(self._connect)
             self.server.on_client_disconnect(self._disconnect)
         except BaseException:  # e.g. Ctrl+C while the scene is sent: the server's thread would keep us alive
@@ -132,6 +137,7 @@ class OperatorApp:
                 break
         self.session.tick(render=render)
         self.ticks += 1
+        self.plan.update(self.session.policy, self.show_plan.value and not self.session.gate)
         images = self.session.frame.images if render and self.session.frame is not None else None
         if images is not None or mirror:
             self.view.update(self.scene, images, mirror)

@@ -41,9 +41,11 @@ class SceneConfig:
             if not 16 <= value <= 2048:
                 raise UsageError(f"{name.replace('_', ' ')} {value} is out of range; use 16..2048 pixels.")
         unknown = [c for c in self.cameras if c not in CAMERAS]
-        if unknown or len(set(self.cameras)) != len(self.cameras):
-            raise UsageError(f"unknown or repeated camera(s) {unknown or list(self.cameras)}; valid: "
-                             f"{', '.join(CAMERAS)} (or none, for the low-dimensional lane).")
+        if unknown:
+            raise UsageError(f"unknown camera(s) {unknown}; valid: {', '.join(CAMERAS)} (or none, for the "
+                             "low-dimensional lane).")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise UsageError(f"cameras {list(self.cameras)} name one twice; name each at most once.")
         if self.solver not in SOLVERS:
             raise UsageError(f"unknown solver {self.solver!r}; valid: {', '.join(SOLVERS)}.")
         if self.timestep <= 0 or self.control_hz <= 0:

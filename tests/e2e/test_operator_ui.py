@@ -105,6 +105,20 @@ def test_operator_ui_end_to_end(app, tmp_path):
             time.sleep(0.02)
         assert all(len(s) >= 10 for s in seen), [len(s) for s in seen]
 
+        # The policy's plan: each arm's next second drawn, redrawn as new chunks arrive, off by its checkbox.
+        plan = app.plan
+        wait_for(lambda: plan.redrawn >= 1 and all(h.visible for h in plan.handles.values()), what="the plan")
+        first, redrawn = {arm: p.copy() for arm, p in plan.paths.items()}, plan.redrawn
+        wait_for(lambda: plan.redrawn >= redrawn + 2, what="the plan to follow new chunks")
+        for arm, handle in plan.handles.items():
+            assert np.allclose(handle.points[0, 0], plan.paths[arm][0], atol=1e-5)  # the drawn line is the path
+            assert not np.array_equal(plan.paths[arm], first[arm]), arm  # it moved with the new chunk
+        page.get_by_text("Show the policy's plan").click()
+        wait_for(lambda: not app.show_plan.value and not any(h.visible for h in plan.handles.values()),
+                 what="the plan to be hidden")
+        page.get_by_text("Show the policy's plan").click()
+        wait_for(lambda: app.show_plan.value, what="the plan to be shown again")
+
         # A second client only watches.
         watcher = browser.new_page(viewport={"width": 1000, "height": 700})
         watcher.goto(url)
@@ -119,6 +133,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
         wait_for(lambda: app.session.status().episode > episode, what="the reset")
         page.get_by_role("button", name="Take over (T)").click()
         wait_for(lambda: app.session.gate, what="the gate to flip")
+        wait_for(lambda: not any(h.visible for h in app.plan.handles.values()), what="the plan hidden: a human drives")
         page.wait_for_selector("#hgdagger-control[data-gate='1']", timeout=120_000)
 
         # Drag the left gizmo along its first axis (the gripper's x points down): the target and the arm follow.
