@@ -510,6 +510,8 @@ def experiment(
                                         "and collection; the same held-out seeds), each with its BC baseline.")] = 1,
     calibration_episodes: Annotated[int, typer.Option(min=1, help="Round-0 rollouts that calibrate the "
                                                       "discrepancy gate's threshold.")] = 10,
+    chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
+                                              "run side by side; `hgdagger report` joins them).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
@@ -522,7 +524,13 @@ def experiment(
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes)
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
-    if chains > 1:
+    if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds
+        from dataclasses import replace
+
+        from hgdagger.chains import chain_path
+
+        cfg = replace(cfg, dataset=chain_path(cfg.dataset, chain), chain=chain)
+    elif chains > 1:
         result = run_chains(cfg, chains, say)
         _emit(result, as_json, _render_chains)
         return

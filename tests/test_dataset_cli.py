@@ -42,7 +42,7 @@ def demos(tmp_path_factory) -> Path:
         for e, gates in enumerate([[0] * 5 + [1] * 7 + [0] * 3 + [1] * 4, [0] * 9]):
             rec.begin_episode(e, "fold the towel in half")
             for t, g in enumerate(gates):
-                rec.add_step(Observation(images, np.zeros(14), "", t / 50), np.full(14, t), bool(g))
+                rec.add_step(Observation(images, np.zeros(14), "", t / 50, np.zeros((9, 3))), np.full(14, t), bool(g))
             rec.end_episode(False, 20.0)
     return path
 

@@ -97,6 +97,8 @@ class Recorder:
             frame = {f"observation.images.{c}": observation.images[c] for c in self.cameras}
             frame["observation.state"] = np.asarray(observation.qpos, dtype=np.float32)
             if self.keypoints:
+                if observation.keypoints is None:
+                    raise ValueError("this dataset records the garment's keypoints, and the observation has none")
                 frame["observation.keypoints"] = np.asarray(observation.keypoints, dtype=np.float32).ravel()
             frame["action"] = np.asarray(action, dtype=np.float32)
             frame["episode_index"] = ep.index
