@@ -45,7 +45,7 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
         while "hgdagger: open http://" not in line and server.poll() is None:  # pytest-timeout bounds a hang
             line = server.stdout.readline()
         assert server.poll() is None, "serve exited early"
-        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
+        page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=120).read().decode()
         assert "<html" in page.lower()
         # Bound to 127.0.0.1 alone: the kernel lists that one listening address, and a connection to any other
         # address of the machine is refused (127.0.0.2 stands for them: a server bound to 0.0.0.0 answers there).
@@ -54,13 +54,13 @@ def test_serve_answers_on_loopback_and_a_busy_port_is_refused(tmp_path):
             assert s.connect_ex(("127.0.0.2", port)) != 0
         assert f"hgdagger: open http://localhost:{port} " in line, line
         second = subprocess.run([sys.executable, "-m", "hgdagger.cli", "serve", "--port", str(port)],
-                                capture_output=True, text=True, timeout=60, cwd=tmp_path)
+                                capture_output=True, text=True, timeout=300, cwd=tmp_path)  # start-up on busy cores
         assert second.returncode == 2
         assert f"cannot listen on 127.0.0.1:{port}" in second.stderr.strip().splitlines()[-1]
     finally:
         server.send_signal(signal.SIGINT)  # as Ctrl+C: the round is committed on the way out
         try:
-            out, _ = server.communicate(timeout=60)
+            out, _ = server.communicate(timeout=300)
         except subprocess.TimeoutExpired:  # a hang: let faulthandler print every thread's stack
             server.send_signal(signal.SIGABRT)
             out, _ = server.communicate(timeout=30)

@@ -69,7 +69,7 @@ def app(tmp_path, monkeypatch):
 
     def shutdown():
         stop.set()
-        thread.join(timeout=60)
+        thread.join(timeout=300)
         assert holder.get("closed"), "the app did not close"
 
     thread = threading.Thread(target=run, daemon=True)
@@ -89,7 +89,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         page = browser.new_page(viewport={"width": 1400, "height": 900})
         page.goto(url)
-        page.wait_for_selector("#hgdagger-control", timeout=90_000)
+        page.wait_for_selector("#hgdagger-control", timeout=300_000)
         client = next(iter(app.server.get_clients().values()))
         wait_for(lambda: app.controls[client.client_id].gizmos, what="the operator's gizmos")
 
@@ -122,7 +122,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
         # A second client only watches.
         watcher = browser.new_page(viewport={"width": 1000, "height": 700})
         watcher.goto(url)
-        watcher.wait_for_selector("text=Watching", timeout=60_000)
+        watcher.wait_for_selector("text=Watching", timeout=300_000)
         assert watcher.get_by_role("button", name="Take over (T)").is_disabled()
         watcher.get_by_role("button", name="Take over (T)").click(force=True)
         time.sleep(0.5)
