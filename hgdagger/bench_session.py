@@ -92,7 +92,7 @@ def bench_session(seconds: float = 20.0) -> dict:
             rtf_without_plan = (app.ticks - ticks0) / 50.0 / (time.perf_counter() - t0)
             app.show_plan.value, redrawn0 = True, app.plan.redrawn
             time.sleep(1.0)
-            page.evaluate(COUNT_FEED_UPDATES)
+            page.evaluate("() => { window.__feeds = 0; }")  # the observer counts on; start its count afresh
             t0, ticks0, frames0, cpu0 = time.perf_counter(), app.ticks, app.frames_sent, _cpu_seconds()
             measure.set()
             time.sleep(seconds)
