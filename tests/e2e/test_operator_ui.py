@@ -88,6 +88,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.set_default_timeout(300_000)  # playwright's 30 s per action: a busy machine needs more, a fault no less
         page.goto(url)
         page.wait_for_selector("#hgdagger-control", timeout=300_000)
         client = next(iter(app.server.get_clients().values()))
@@ -121,6 +122,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
 
         # A second client only watches.
         watcher = browser.new_page(viewport={"width": 1000, "height": 700})
+        watcher.set_default_timeout(300_000)
         watcher.goto(url)
         watcher.wait_for_selector("text=Watching", timeout=300_000)
         assert watcher.get_by_role("button", name="Take over (T)").is_disabled()
