@@ -36,6 +36,14 @@ def wait_for(predicate, timeout=120.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def press(control) -> None:
+    """Click a panel control as a person would, scrolled to the middle of the panel first: scrolled only just
+    into view, it can sit under another element of the panel, which then takes the click (seen on a busy
+    machine)."""
+    control.evaluate("el => el.scrollIntoView({block: 'center'})")
+    control.click()
+
+
 def rotation(wxyz) -> np.ndarray:
     m = np.zeros(9)
     mujoco.mju_quat2Mat(m, np.asarray(wxyz, float))
@@ -114,10 +122,10 @@ def test_operator_ui_end_to_end(app, tmp_path):
         for arm, handle in plan.handles.items():
             assert np.allclose(handle.points[0, 0], plan.paths[arm][0], atol=1e-5)  # the drawn line is the path
             assert not np.array_equal(plan.paths[arm], first[arm]), arm  # it moved with the new chunk
-        page.get_by_text("Show the policy's plan").click()
+        press(page.get_by_text("Show the policy's plan"))
         wait_for(lambda: not app.show_plan.value and not any(h.visible for h in plan.handles.values()),
                  what="the plan to be hidden")
-        page.get_by_text("Show the policy's plan").click()
+        press(page.get_by_text("Show the policy's plan"))
         wait_for(lambda: app.show_plan.value, what="the plan to be shown again")
 
         # A second client only watches.
@@ -131,9 +139,9 @@ def test_operator_ui_end_to_end(app, tmp_path):
         assert not app.session.gate
 
         episode = app.session.status().episode
-        page.get_by_role("button", name="Reset (N)").click()  # a fresh episode, 20 s ahead
+        press(page.get_by_role("button", name="Reset (N)"))  # a fresh episode, 20 s ahead
         wait_for(lambda: app.session.status().episode > episode, what="the reset")
-        page.get_by_role("button", name="Take over (T)").click()
+        press(page.get_by_role("button", name="Take over (T)"))
         wait_for(lambda: app.session.gate, what="the gate to flip")
         wait_for(lambda: not any(h.visible for h in app.plan.handles.values()), what="the plan hidden: a human drives")
         page.wait_for_selector("#hgdagger-control[data-gate='1']", timeout=120_000)
@@ -164,7 +172,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
         human = app.session.status().round_human_steps
 
         # Close round & train: round 1 is sealed and trained on; the session goes on with the new policy.
-        page.get_by_role("button", name="Close round & train").click()
+        press(page.get_by_role("button", name="Close round & train"))
         wait_for(lambda: app.session.round == 2, 300, "the new policy")
         assert app.session.policy.name.endswith("round_001")
         page.wait_for_selector("text=round 1 trained", timeout=120_000)
