@@ -95,7 +95,8 @@ def _band(ax, rounds: list[dict], key: str, scale: float, color: str, label: str
     shown = [r for r in rounds if r[key] is not None]
     x = [r["round"] for r in shown]
     for k in range(len(shown[0][key]["chains"]) if shown else 0):
-        ax.plot(x, [scale * (r[key]["chains"][k] or np.nan) for r in shown], color=color, alpha=0.25, lw=1)
+        values = [r[key]["chains"][k] for r in shown]  # a chain's 0 is drawn; only an unmeasured one is left out
+        ax.plot(x, [np.nan if v is None else scale * v for v in values], color=color, alpha=0.25, lw=1)
     ax.fill_between(x, [scale * r[key]["min"] for r in shown], [scale * r[key]["max"] for r in shown],
                     color=color, alpha=0.15, lw=0)
     ax.plot(x, [scale * r[key]["mean"] for r in shown], "o-", color=color, label=label)
