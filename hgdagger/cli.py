@@ -512,24 +512,25 @@ def experiment(
                                                       "discrepancy gate's threshold.")] = 10,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
                                               "run side by side; `hgdagger report` joins them).")] = None,
+    round0_from: Annotated[str | None, typer.Option(help="Start from another experiment's round 0 (its "
+                                                    "demonstrations, checkpoint, evaluation and gate calibration; "
+                                                    "chain K from its chain K), to compare gates or settings from "
+                                                    "one start.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
-    from hgdagger.experiment import ExperimentConfig, run_chains, run_experiment
+    from hgdagger.experiment import ExperimentConfig, chain_config, run_chains, run_experiment
 
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
                            batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
-                           calibration_episodes=calibration_episodes)
+                           calibration_episodes=calibration_episodes,
+                           round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds
-        from dataclasses import replace
-
-        from hgdagger.chains import chain_path
-
-        cfg = replace(cfg, dataset=chain_path(cfg.dataset, chain), chain=chain)
+        cfg = chain_config(cfg, chain)
     elif chains > 1:
         result = run_chains(cfg, chains, say)
         _emit(result, as_json, _render_chains)

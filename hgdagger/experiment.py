@@ -70,6 +70,7 @@ class ExperimentConfig:
     gate: str = "failure"  # the simulated operator's gate (collect.simulated_operator)
     calibration_episodes: int = 10  # the discrepancy gate's round-0 rollouts that set its threshold
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
+    round0_from: Path | None = None  # start from this experiment's round 0 (demonstrations, checkpoint, evaluation)
 
     def __post_init__(self) -> None:
         counts = ("rounds", "demo_episodes", "episodes_per_round", "bc_steps", "round_steps", "batch_size",
@@ -103,6 +104,47 @@ class ExperimentConfig:
 
     def collection_seed(self, r: int) -> int:
         return collection_seed(r) + CHAIN_SEEDS * self.chain
+
+
+def chain_config(cfg: ExperimentConfig, k: int) -> ExperimentConfig:
+    """Chain k of a several-chain experiment: into <dataset>-chain<k>, with that chain's seeds (and round 0 from
+    chain k of `round0_from`)."""
+    from hgdagger.chains import chain_path
+
+    source = None if cfg.round0_from is None else chain_path(cfg.round0_from, k)
+    return replace(cfg, dataset=chain_path(cfg.dataset, k), chain=k, round0_from=source)
+
+
+def _copy_round_0(cfg: ExperimentConfig, log: PhaseLog, say) -> None:
+    """Start the chain from `cfg.round0_from`'s round 0: its sealed demonstrations (hash-checked), its finished
+    checkpoint with its evaluation and gate calibration, and its phase times (what round 0 cost, paid once)."""
+    source = Path(cfg.round0_from)
+    src_ckpt, out = round_checkpoint(source, 0), round_checkpoint(cfg.dataset, 0)
+    src = Dataset.open(source) if (source / "dataset.json").exists() else None
+    if src is None or 0 not in src.rounds() or src.info(0).status != "sealed" or not finished(src_ckpt):
+        raise UsageError(f"--round0-from {source}: it has no finished round 0 (sealed demonstrations and a trained "
+                         f"{src_ckpt}); run that experiment first.")
+    ds = Dataset.open(cfg.dataset) if (cfg.dataset / "dataset.json").exists() else None
+    if ds is not None and 0 in ds.rounds() and ds.info(0).hash != src.info(0).hash:
+        raise UsageError(f"{cfg.dataset} holds a round 0 of its own; leave out --round0-from, or start a new dataset.")
+    if ds is not None and 0 in ds.rounds() and finished(out):
+        return  # copied by an earlier run
+    say(f"round 0: copied from {source} ({src.info(0).episodes} demonstrations, {src_ckpt})")
+    if not finished(out):
+        staging = out.with_name(f"{out.name}.copying")
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.copytree(src_ckpt, staging)
+        shutil.rmtree(out, ignore_errors=True)
+        staging.rename(out)
+    ds = Dataset.open_or_create(cfg.dataset, src.schema)
+    if 0 in ds.rounds():  # copied by a run cut short before the checkpoint was copied
+        return
+    ds.copy_round(src, 0)
+    Dataset.open(cfg.dataset).seal(0)
+    phases = report_root(source) / "phases.json"
+    if phases.exists():
+        log.add(0, {k: v for k, v in read_json(phases, "experiment phase log").get("0", {}).items()
+                    if k.endswith("_s")})
 
 
 def _check_held_out(cfg: ExperimentConfig) -> None:
@@ -254,10 +296,10 @@ def scene_for(cfg: ExperimentConfig) -> SceneConfig:
 def run_chains(cfg: ExperimentConfig, chains: int, say: Callable[[str], None] = print) -> dict:
     """`chains` independent chains of `cfg` (chain k into <dataset>-chain<k>, with its own seeds and BC
     baseline), then their joint report in reports/<dataset>/ (hgdagger/chains.py)."""
-    from hgdagger.chains import chain_path, chains_report, write_chains_report
+    from hgdagger.chains import chains_report, write_chains_report
 
     start = time.perf_counter()
-    configs = [replace(cfg, dataset=chain_path(cfg.dataset, k), chain=k) for k in range(chains)]  # all checked
+    configs = [chain_config(cfg, k) for k in range(chains)]  # all checked
     for k, chain in enumerate(configs):
         say(f"chain {k} of {chains}: {chain.dataset}")
         run_experiment(chain, say)
@@ -275,7 +317,10 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
 
     log = PhaseLog(report_root(path) / "phases.json")
     ds = Dataset.open(path) if (path / "dataset.json").exists() else None
-    if ds is None or 0 not in ds.rounds():
+    if cfg.round0_from is not None:
+        _copy_round_0(cfg, log, say)
+        _check_held_out(cfg)
+    elif ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
         with log.timed(0, "collect"):
             record_demos(path, scene, cfg.demo_episodes, cfg.demo_seed())

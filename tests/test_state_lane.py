@@ -80,6 +80,34 @@ def test_each_chain_has_its_own_seeds_a_calibrated_gate_and_camera_less_frames_w
     assert phases["0"]["calibrate_s"] > 0
 
 
+def test_the_failure_gate_starts_from_the_same_round_0_and_a_chain_of_its_own_is_not_overwritten(chains):
+    cwd, _ = chains
+    args = [a for a in EXPERIMENT if a != "discrepancy"]
+    args[args.index("--gate") + 1:args.index("--gate") + 1] = ["failure"]
+    args[args.index("--rounds") + 1] = "1"
+    r = hgdagger(*args, "--chain", "1", "--dataset", "./fail", "--round0-from", "./exp", "--json", cwd=cwd)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "copied from exp-chain1" in r.stderr
+    source, copy = Dataset.open(cwd / "exp-chain1"), Dataset.open(cwd / "fail-chain1")
+    assert copy.info(0).status == "sealed" and copy.info(0).hash == source.info(0).hash
+    assert copy.episode_table(0)["seed"].tolist() == [1000, 1001]  # chain 1's demonstrations
+    assert copy.episode_table(1)["seed"].tolist() == [11_000]
+    ckpt = cwd / "checkpoints"
+    for name in ("model.safetensors", "evaluations.json", "gate.json"):
+        assert (ckpt / "fail-chain1" / "round_000" / name).read_bytes() == \
+            (ckpt / "exp-chain1" / "round_000" / name).read_bytes()
+    phases = [json.loads((cwd / "reports" / d / "phases.json").read_text())["0"] for d in ("exp-chain1", "fail-chain1")]
+    assert {k: v for k, v in phases[0].items() if k.endswith("_s")} == phases[1]  # what round 0 cost, paid once
+    # A dataset with a round 0 of its own is refused, and nothing in it changes.
+    before = Dataset.open(cwd / "exp-chain0").info(0).hash
+    r = hgdagger(*args, "--dataset", "./exp-chain0", "--round0-from", "./fail-chain1", cwd=cwd)
+    assert r.returncode == 2 and "holds a round 0 of its own" in r.stderr.strip().splitlines()[-1], r.stderr
+    assert Dataset.open(cwd / "exp-chain0").info(0).hash == before
+    r = hgdagger(*args, "--dataset", "./new", "--round0-from", "./missing", cwd=cwd)
+    assert r.returncode == 2 and "has no finished round 0" in r.stderr.strip().splitlines()[-1], r.stderr
+    assert not (cwd / "new").exists()
+
+
 def test_the_image_lane_refuses_a_camera_less_dataset_and_the_state_lane_an_old_one(chains, tmp_path):
     cwd, _ = chains
     r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "x"),
