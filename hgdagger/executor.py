@@ -17,7 +17,9 @@ a worker thread. A new chunk is requested `replan_every` ticks into the current 
 
 Every chunk is checked on arrival: a NaN or infinite action rejects the whole chunk (execution continues on
 the old one, or holds the last action), out-of-range actions are clamped to the joint limits; both are
-counted and their reasons logged. `reset()` drops the current chunk and any pending result (after a
+counted and their reasons logged. An inference may also return (K, H, A): row 0 is the chunk to execute,
+the other rows are further noise draws for the same observation, kept beside it (`alternatives`) to show
+how sure the policy is; only row 0 is ever executed. `reset()` drops the current chunk and any pending result (after a
 take-over the stale chunk must not run), so the next step requests a fresh one.
 """
 
@@ -36,7 +38,7 @@ log = logging.getLogger(__name__)
 MODES = ("sync", "naive", "rtc")
 DELAY_MARGIN = 2  # ticks committed beyond the slowest of the last 20 inference delays
 
-# infer(observation, committed (d, A) or None) -> chunk (H, A)
+# infer(observation, committed (d, A) or None) -> chunk (H, A), or (K, H, A) with K - 1 alternative draws
 Infer = Callable[[object, np.ndarray | None], np.ndarray]
 
 
@@ -63,6 +65,7 @@ class ChunkExecutor:
         self.stats = ExecutorStats()
         self._lock = threading.Lock()
         self._chunk: np.ndarray | None = None
+        self._alternatives: np.ndarray | None = None  # (K - 1, H, A) other draws of the current chunk
         self._index = 0
         self._last: np.ndarray | None = None
         self._pending: tuple[int, int] | None = None  # (generation, tick requested)
@@ -77,12 +80,20 @@ class ChunkExecutor:
         with self._lock:
             self._generation += 1
             self._chunk, self._pending, self._ready, self._index, self._last = None, None, None, 0, None
+            self._alternatives = None
             self._arrived.clear()
 
     def plan(self, ticks: int) -> np.ndarray | None:
         """The next `ticks` actions as the current chunk plans them (fewer near its end; None without one)."""
         chunk, i = self._chunk, self._index
         return None if chunk is None else chunk[min(i, len(chunk) - 1): i + ticks].copy()
+
+    def alternatives(self, ticks: int) -> np.ndarray | None:
+        """(K - 1, n, A): the same stretch as `plan(ticks)` in the current chunk's other draws (None without)."""
+        chunk, others, i = self._chunk, self._alternatives, self._index
+        if chunk is None or others is None:
+            return None
+        return others[:, min(i, len(chunk) - 1): i + ticks].copy()
 
     def wait_for_chunk(self, timeout: float) -> bool:
         """Block until a requested chunk has arrived (the next `step` takes it); False after `timeout` s.
@@ -91,7 +102,7 @@ class ChunkExecutor:
 
     def _check(self, chunk: np.ndarray) -> np.ndarray | None:
         chunk = np.asarray(chunk, dtype=np.float64)
-        if chunk.ndim != 2 or not np.all(np.isfinite(chunk)):
+        if chunk.ndim not in (2, 3) or not np.all(np.isfinite(chunk)):
             self.stats.rejected += 1
             self._note("rejected a chunk with NaN/inf actions or a wrong shape")
             return None
@@ -154,8 +165,9 @@ class ChunkExecutor:
                     self._note(f"inference took {waited} ticks, more than the committed {self._prefix_size()}")
                 # Next time, commit as many actions as the slowest recent request needed, plus a margin.
                 self.delay = min(self.horizon - 1, max(self.stats.delays[-20:]) + DELAY_MARGIN)
-                start = min(waited, len(chunk) - 1) if self._chunk is not None else 0
-                self._chunk, self._index = chunk, start
+                draws = chunk if chunk.ndim == 3 else chunk[None]
+                start = min(waited, draws.shape[1] - 1) if self._chunk is not None else 0
+                self._chunk, self._alternatives, self._index = draws[0], draws[1:] if len(draws) > 1 else None, start
         if self._pending is None and (self._chunk is None or self._index >= self.replan_every):
             self._request(obs)
             if self.mode == "sync":

@@ -60,6 +60,10 @@ class PolicyController:
         self.executor: ChunkExecutor | None = None
         self.last: np.ndarray | None = None
         self.generator = torch.Generator().manual_seed(0)
+        # Extra noise draws per chunk, beside the one executed, to show how sure the plan is (the UI sets it while
+        # the plan is drawn); their noise has its own stream, so the executed chunks stay those drawn without.
+        self.spread_draws = 0
+        self._spread_generator = torch.Generator().manual_seed(1)
         self._seeded_for: int | None = None
         self.chunk_times: deque[float] = deque(maxlen=1000)  # observation time (s) of each chunk requested
         self._infer_lock = threading.Lock()  # a dropped request may still run while a fresh one starts
@@ -75,10 +79,15 @@ class PolicyController:
         state = torch.from_numpy(obs.qpos.astype(np.float32))[None]
         prefix = None if committed is None else torch.from_numpy(committed.astype(np.float32))[None]
         self.chunk_times.append(float(obs.t))
+        extra = self.spread_draws
         with self._infer_lock, torch.no_grad():
             noise = torch.randn(1, cfg.horizon, cfg.action_dim, generator=self.generator)
-            chunk = sample_actions(self.policy, observation, [obs.instruction], state, committed=prefix, noise=noise)
-        return chunk[0].numpy().astype(np.float64)
+            if extra:
+                noise = torch.cat([noise, torch.randn(extra, cfg.horizon, cfg.action_dim,
+                                                      generator=self._spread_generator)])
+            chunk = sample_actions(self.policy, observation, [obs.instruction], state, committed=prefix, noise=noise,
+                                   draws=1 + extra)
+        return (chunk if extra else chunk[0]).numpy().astype(np.float64)
 
     def reset(self, scene: FoldingScene) -> None:
         """Start (or restart, after a human correction) from the scene's state: any chunk in flight is dropped."""

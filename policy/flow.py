@@ -64,19 +64,26 @@ def flow_loss(policy: VLAPolicy, observation: torch.Tensor, instructions: list[s
 
 @torch.no_grad()
 def sample_actions(policy: VLAPolicy, observation: torch.Tensor, instructions: list[str], state: torch.Tensor,
-                   committed: torch.Tensor | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
-    """An action chunk (B, H, A) in physical units; its first d = committed.shape[1] actions are `committed`."""
+                   committed: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+                   draws: int = 1) -> torch.Tensor:
+    """An action chunk (B, H, A) in physical units; its first d = committed.shape[1] actions are `committed`.
+    With `draws` > 1, that many chunks per observation from one backbone pass: (B * draws, H, A), each
+    observation's draws in a row (`noise`, if given, has as many rows)."""
     cfg = policy.cfg
-    bsz, horizon = state.shape[0], cfg.horizon
+    horizon = cfg.horizon
     d = 0 if committed is None else committed.shape[1]
     if d >= horizon:
         raise ValueError(f"a committed prefix of {d} actions leaves nothing to predict (horizon {horizon})")
     s = (state - policy.state_mean) / policy.state_std
+    prefix = policy.encode(observation, instructions, s)
+    if draws > 1:
+        prefix, s = prefix.repeat(draws), s.repeat_interleave(draws, dim=0)
+        committed = None if committed is None else committed.repeat_interleave(draws, dim=0)
+    bsz = s.shape[0]
     x = torch.randn(bsz, horizon, cfg.action_dim, device=state.device) if noise is None else noise.clone()
     delay = torch.full((bsz,), d, device=state.device)
     if d:
         x[:, :d] = (committed - policy.action_mean) / policy.action_std
-    prefix = policy.encode(observation, instructions, s)
     context = policy.expert.context(prefix, s)  # one backbone pass and one context for all steps
     steps = cfg.denoise_steps
     for k in range(steps):

@@ -100,6 +100,22 @@ def test_rtc_inference_slower_than_the_committed_prefix_is_logged_and_the_prefix
     assert ex.delay == 17 and len(inference.prefixes()[-1]) == 17
 
 
+def test_other_draws_are_kept_beside_the_executed_chunk_and_never_run():
+    def plan(n, committed):  # row 0 runs; rows 1-2 are other draws, ramps offset by 0.5 and 0.9
+        ramp = np.linspace(0, 0.2, H)[:, None] * np.ones(A) + 0.01 * n
+        return np.stack([ramp, ramp + 0.5, np.clip(ramp + 0.9, -1, 2)])
+
+    inference = TickedInference(6, plan)
+    ex = ChunkExecutor(inference, "rtc", H, LOW, HIGH, replan_every=4, initial_delay=12)
+    actions = run(ex, inference, range(40))
+    assert max(np.max(a) for a in actions if a is not None) < 0.5  # only row 0 was ever executed
+    ahead, others = ex.plan(5), ex.alternatives(5)
+    assert others.shape == (2, 5, A)
+    assert np.allclose(others[0], ahead + 0.5) and np.allclose(others[1], np.minimum(ahead + 0.9, 1.0))  # clamped
+    ex.reset()
+    assert ex.plan(5) is None and ex.alternatives(5) is None
+
+
 def test_naive_switch_jumps_where_rtc_does_not():
     inference = TickedInference(6, lambda n, committed: np.full((H, A), n * 0.01))
     ex = ChunkExecutor(inference, "naive", H, LOW, HIGH, replan_every=4)

@@ -95,6 +95,27 @@ def test_inference_returns_the_committed_prefix_exactly(policy, batch):
     assert torch.isfinite(out).all()
 
 
+def test_several_draws_at_inference_share_one_backbone_pass_and_each_keeps_the_prefix(policy, batch):
+    k, committed = 3, batch["actions"][:, :5]
+    noise = torch.randn(B * k, H, A, generator=torch.Generator().manual_seed(7))
+    calls = []
+    hook = policy.backbone.register_forward_hook(lambda m, args, out: calls.append(len(args[0])))
+    try:
+        many = sample_actions(policy.eval(), batch["observation"], batch["instructions"], batch["state"],
+                              committed=committed, noise=noise, draws=k)
+    finally:
+        hook.remove()
+    assert calls == [B] and many.shape == (B * k, H, A)
+    assert torch.equal(many[:, :5], committed.repeat_interleave(k, 0))
+    for i in range(B):  # each draw is what one draw alone with that noise gives
+        for j in range(k):
+            alone = sample_actions(policy, batch["observation"][i:i + 1], batch["instructions"][i:i + 1],
+                                   batch["state"][i:i + 1], committed=committed[i:i + 1],
+                                   noise=noise[i * k + j:i * k + j + 1])
+            assert torch.allclose(many[i * k + j], alone[0], atol=1e-5)
+    assert not torch.allclose(many[0, 5:], many[1, 5:])  # the draws differ after the prefix
+
+
 def test_prefix_time_is_the_same_in_training_and_inference(policy, batch):
     seen = []
     hook = policy.expert.register_forward_pre_hook(lambda m, args: seen.append(args[3].detach().clone()))

@@ -122,9 +122,19 @@ def test_operator_ui_end_to_end(app, tmp_path):
         for arm, handle in plan.handles.items():
             assert np.allclose(handle.points[0, 0], plan.paths[arm][0], atol=1e-5)  # the drawn line is the path
             assert not np.array_equal(plan.paths[arm], first[arm]), arm  # it moved with the new chunk
+        # How sure it is: four more noise draws of each chunk drawn thin beside it, their spread in the panel.
+        wait_for(lambda: plan.spread is not None and all(h.visible for h in plan.spread_handles.values()),
+                 what="the plan's other draws")
+        for arm, handle in plan.spread_handles.items():
+            assert len(handle.points) == plan.draws * (plan.ticks - 1) and plan.spread[arm] > 0
+        readout = page.get_by_text("Plan spread, next second:")
+        readout.wait_for(timeout=120_000)
+        assert "left" in readout.inner_text() and " cm" in readout.inner_text()
         press(page.get_by_text("Show the policy's plan"))
         wait_for(lambda: not app.show_plan.value and not any(h.visible for h in plan.handles.values()),
                  what="the plan to be hidden")
+        assert app.session.policy.spread_draws == 0 and not any(h.visible for h in plan.spread_handles.values())
+        readout.wait_for(state="hidden", timeout=120_000)
         press(page.get_by_text("Show the policy's plan"))
         wait_for(lambda: app.show_plan.value, what="the plan to be shown again")
 
