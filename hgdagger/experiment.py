@@ -353,7 +353,9 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             gate = _gate_threshold(cfg, scene, log, say)
     conditions = report_conditions(path)  # of the rounds' checkpoints: the baseline's evaluation adds none
     rows = round_report(path, conditions)
-    result = {"config": {**asdict(cfg), "dataset": str(path)}, "rounds": rows, "phases": log.rounds,
+    result = {"config": {**asdict(cfg), "dataset": str(path),
+                         "round0_from": None if cfg.round0_from is None else str(cfg.round0_from)},
+              "rounds": rows, "phases": log.rounds,
               "gate_threshold": None if gate is None else gate.threshold}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)

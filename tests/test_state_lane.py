@@ -85,6 +85,7 @@ def test_the_failure_gate_starts_from_the_same_round_0_and_a_chain_of_its_own_is
     args = [a for a in EXPERIMENT if a != "discrepancy"]
     args[args.index("--gate") + 1:args.index("--gate") + 1] = ["failure"]
     args[args.index("--rounds") + 1] = "1"
+    del args[args.index("--chains"):args.index("--chains") + 2]  # one chain at a time here
     r = hgdagger(*args, "--chain", "1", "--dataset", "./fail", "--round0-from", "./exp", "--json", cwd=cwd)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "copied from exp-chain1" in r.stderr

@@ -119,14 +119,14 @@ def test_operator_ui_end_to_end(app, tmp_path):
         wait_for(lambda: plan.redrawn >= 1 and all(h.visible for h in plan.handles.values()), what="the plan")
         first, redrawn = {arm: p.copy() for arm, p in plan.paths.items()}, plan.redrawn
         wait_for(lambda: plan.redrawn >= redrawn + 2, what="the plan to follow new chunks")
-        for arm, handle in plan.handles.items():
-            assert np.allclose(handle.points[0, 0], plan.paths[arm][0], atol=1e-5)  # the drawn line is the path
-            assert not np.array_equal(plan.paths[arm], first[arm]), arm  # it moved with the new chunk
+        # The loop thread redraws while this one reads: each check is retried until one redraw is read whole.
+        wait_for(lambda: all(np.allclose(h.points[0, 0], plan.paths[arm][0], atol=1e-5)  # the line is the path
+                             for arm, h in plan.handles.items()), what="the drawn line to be the plan's path")
+        assert all(not np.array_equal(plan.paths[arm], first[arm]) for arm in first)  # it moved with new chunks
         # How sure it is: four more noise draws of each chunk drawn thin beside it, their spread in the panel.
-        wait_for(lambda: plan.spread is not None and all(h.visible for h in plan.spread_handles.values()),
-                 what="the plan's other draws")
-        for arm, handle in plan.spread_handles.items():
-            assert len(handle.points) == plan.draws * (plan.ticks - 1) and plan.spread[arm] > 0
+        wait_for(lambda: plan.spread is not None and all(h.visible for h in plan.spread_handles.values())
+                 and all(len(h.points) == plan.draws * (len(plan.paths[arm]) - 1) and plan.spread[arm] > 0
+                         for arm, h in plan.spread_handles.items()), what="the plan's other draws")
         readout = page.get_by_text("Plan spread, next second:")
         readout.wait_for(timeout=120_000)
         assert "left" in readout.inner_text() and " cm" in readout.inner_text()
