@@ -75,3 +75,40 @@ def test_expert_regrasps_a_corner_dropped_mid_carry(scene):
     while not (info := scene.step(expert.action(scene))).done:
         pass
     assert info.outcome.success
+
+
+def test_an_expert_started_mid_grasp_or_mid_carry_commands_what_the_running_one_does(scene):
+    """The operator at a takeover is an expert started at that moment; its labels must agree with the
+    demonstrations in the same states. Started while an arm goes down over its corner, rests, closes, carries
+    or lets go, it carries on in the same phase (it does not go back up to start the grasp over) and commands
+    the same pinch points within 3.5 cm over the next half second."""
+    from hgdagger.kinematics import PinchPoints
+
+    fk = PinchPoints(scene.config)
+    grasping, carrying = {"descend", "dwell", "close"}, {"arc", "settle", "release"}
+    running = FoldingExpert()
+    scene.reset(900)
+    running.reset(scene)
+    started, checked = {}, 0
+    while True:
+        action = running.action(scene)
+        phases = {a: running.arms[a].phase for a in ARMS}
+        if scene.steps % 10 == 5 and any(p in grasping | carrying for p in phases.values()):
+            late = FoldingExpert()
+            late.reset(scene)
+            started[scene.steps] = (late, phases, [])
+        for late, phases, gaps in started.values():
+            if len(gaps) < 25:
+                ours, theirs = fk(action), fk(late.action(scene))
+                if not gaps:  # the phase it starts in, read from the state alone
+                    for a in ARMS:
+                        family = grasping if phases[a] in grasping else carrying if phases[a] in carrying else None
+                        assert family is None or late.arms[a].phase in family, (scene.steps, a, phases[a],
+                                                                                late.arms[a].phase)
+                gaps.append(max(float(np.linalg.norm(ours[a] - theirs[a])) for a in ARMS))
+        if scene.step(action).done:
+            break
+    for step, (_, phases, gaps) in started.items():
+        assert max(gaps) < 0.035, (step / 50, phases, max(gaps))
+        checked += 1
+    assert checked >= 8

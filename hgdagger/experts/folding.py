@@ -10,6 +10,10 @@ episode (after a policy, an operator or random actions) and still finish:
 2. fold: each arm grasps its corner, both lift together once both hold, carry over the target corner
    (re-aimed every tick), lower, release and retreat. A missed grasp re-opens and tries again; a gripper
    holding the wrong vertex drops it; a corner released off target is grasped again.
+
+It takes control where the state shows which phase an arm is in (going down over its corner, closing on
+it, carrying it, letting go), so that an expert started mid-episode commands what the one that ran from the
+start does: the operator's labels at a takeover must agree with the demonstrations in the same states.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from hgdagger.scene.garments import Move
 from hgdagger.scene.metrics import FoldOutcome
 from hgdagger.scene.mjcf import ARMS, CLOTH_HEIGHT
 from hgdagger.scene.sim import FoldingScene
+
+RELEASE_ANGLE = 0.3  # rad left on the carry arc within which fingers seen opening are letting go
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -163,7 +169,8 @@ class FoldingExpert:
                 # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:
                 # steer the vertex, not the pinch point, onto the destination.
                 offset = here - verts[vertex]
-                goal, opening, speed = self._carry(st, verts[vertex], origin, dest, final, lag, ready, t, dt)
+                goal, opening, speed = self._carry(st, verts[vertex], origin, dest, final, lag, ready, t, dt,
+                                                   commanded=st.pinch - offset, opening=st.opening)
                 goal = goal + offset
             else:
                 goal, opening, speed = self._grasp(st, here, verts[vertex], t)
@@ -183,8 +190,7 @@ class FoldingExpert:
         above = np.array([vertex[0], vertex[1], max(vertex[2], 0.0) + cfg.hover])
         down = np.array([vertex[0], vertex[1], max(vertex[2] - CLOTH_HEIGHT, 0.0) + cfg.grasp_height])
         if st.phase not in ("approach", "descend", "dwell", "close", "reopen"):
-            # A closed gripper must open above the cloth before it can grasp.
-            self._enter(st, "approach" if st.opening > 0.5 else "reopen", t)
+            self._enter(st, self._grasp_entry(st.opening, here, above, down), t)
         if st.phase == "reopen":
             if t - st.since > cfg.release_time:
                 self._enter(st, "approach", t)
@@ -206,8 +212,25 @@ class FoldingExpert:
             self._enter(st, "reopen", t)
         return down, 0.0, cfg.speed * 0.5
 
+    def _grasp_entry(self, opening: float, here: np.ndarray, above: np.ndarray, down: np.ndarray) -> str:
+        """The grasp phase the state shows, so that an expert taking over mid-grasp (the operator at a takeover)
+        carries on as the expert that ran from the start would, instead of starting over: fingers closing at
+        the vertex go on closing, an open gripper over it and below the hover height goes on down (resting at
+        the bottom), one elsewhere approaches; a closed gripper anywhere else must first open above the cloth."""
+        tol = 3 * self.config.reach_tol  # the descent ends within reach_tol or on a timeout: allow for either
+        over = float(np.linalg.norm(here[:2] - above[:2])) < tol
+        at_bottom = over and abs(here[2] - down[2]) < tol
+        if opening < 0.95 and at_bottom:
+            return "close"
+        if opening <= 0.5:
+            return "reopen"
+        if at_bottom:
+            return "dwell"
+        return "descend" if over and here[2] < above[2] - tol else "approach"
+
     def _carry(self, st: _Arm, here: np.ndarray, origin: np.ndarray | None, dest: np.ndarray, final: np.ndarray,
-               lag: float, ready: bool, t: float, dt: float) -> tuple[np.ndarray, float, float]:
+               lag: float, ready: bool, t: float, dt: float, commanded: np.ndarray | None = None,
+               opening: float = 0.0) -> tuple[np.ndarray, float, float]:
         """Carry a held corner from `origin` round the fold line over `dest`, and lay it on `final`.
 
         The corner travels a half-ellipse about the midpoint of origin and dest: lifting it straight to a
@@ -215,6 +238,10 @@ class FoldingExpert:
         runs from pi (at the origin) to 0 (over the destination); `lag` is the angle of the slowest partner arm
         (pi while it holds nothing yet), and no arm runs ahead of it, which would skew the fold. Both let go
         together (`ready`: every partner has settled), since a corner released early is dragged by the other.
+
+        Entering mid-carry (`commanded`: where the last command put the held vertex; `opening`: the gripper's
+        measured opening), the angle is read from the command rather than the lagging cloth, and fingers
+        already opening over the destination go on letting go.
         """
         cfg = self.config
         if st.phase not in ("arc", "settle", "release"):
@@ -225,9 +252,10 @@ class FoldingExpert:
         u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
         place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
         if st.phase not in ("arc", "settle", "release"):
-            along = float(np.dot(here[:2] - mid[:2], u[:2])) / radius
+            at = here if commanded is None else commanded
+            along = float(np.dot(at[:2] - mid[:2], u[:2])) / radius
             st.angle = float(np.arccos(np.clip(along, -1.0, 1.0)))
-            self._enter(st, "arc", t)
+            self._enter(st, "release" if opening > 0.15 and st.angle < RELEASE_ANGLE else "arc", t)
         if st.phase == "arc":
             if st.angle > lag - 0.15:
                 st.angle = max(0.0, st.angle - cfg.carry_speed / radius * dt)
