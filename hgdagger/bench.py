@@ -328,8 +328,15 @@ def bench_session(seconds: float = 20.0) -> dict:
     return run(seconds)
 
 
+def bench_chain(seconds: float = 15.0) -> dict:
+    from hgdagger.bench_chain import bench_chain as run  # trains and evaluates both lanes
+
+    return run(seconds)
+
+
 BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_store, "policy": bench_policy,
-                                              "executor": bench_executor, "session": bench_session}
+                                              "executor": bench_executor, "session": bench_session,
+                                              "chain": bench_chain}
 
 
 def run_benchmark(name: str, seconds: float | None = None) -> dict:

@@ -658,7 +658,8 @@ def serve(
 
 @app.command()
 def bench(
-    name: Annotated[str, typer.Argument(help="Benchmark name: sim, store, policy, executor, session.")],
+    name: Annotated[str, typer.Argument(help="Benchmark name: sim, store, policy, executor, session, "
+                                                      "chain.")],
     seconds: Annotated[float | None, typer.Option(min=0.5, help="Simulated seconds to measure over.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:

@@ -67,3 +67,20 @@ def test_bench_sim_reports_both_real_time_factors():
     assert out["sim_seconds"] == 2.0 and out["ticks"] == 100 and out["episodes"] == 1
     assert out["physics_rtf"] > out["physics_views_rtf"] > 0  # rendering three views costs time
     assert out["peak_memory_mb"] > 0 and out["image_size"] == [240, 320]
+
+
+def test_bench_chain_projects_both_lanes_chains_from_their_measured_unit_costs():
+    r = hgdagger("bench", "chain", "--seconds", "1", "--json", timeout=600)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    # What was measured: each lane's evaluation episode ran to the 1 s limit, the state lane without cameras.
+    assert out["image_episode_steps"] == out["state_episode_steps"] == 50
+    assert out["image_cameras"] == 3 and out["state_cameras"] == 0
+    c = out["counts"]
+    for lane in ("image", "state"):
+        collected = c["rounds"] * c["episodes_per_round"]
+        expected = ((c["demo_episodes"] + collected) * out[f"{lane}_demo_s"]
+                    + (c["bc_steps"] + 2 * c["rounds"] * c["round_steps"]) * out[f"{lane}_train_step_s"]
+                    + ((c["rounds"] + 2) * c["eval_episodes"] + collected) * out[f"{lane}_episode_s"])
+        assert out[f"{lane}_chain_s"] == pytest.approx(expected)
+    assert out["image_over_state_chain"] == pytest.approx(out["image_chain_s"] / out["state_chain_s"])
