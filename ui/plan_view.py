@@ -24,12 +24,10 @@ def segments(path: np.ndarray) -> np.ndarray:
     return np.stack([p[:-1], p[1:]], axis=1)
 
 
-def spread(fk: PinchPoints, plan: np.ndarray, others: np.ndarray) -> dict[str, float]:
+def spread(main: dict[str, np.ndarray], others: list[dict[str, np.ndarray]]) -> dict[str, float]:
     """arm -> the largest, over the planned ticks, mean distance (m) of the other draws' pinch points from the
-    plan's."""
-    main = fk.path(plan)
-    paths = [fk.path(o) for o in others]
-    return {arm: float(np.max(np.mean([np.linalg.norm(p[arm] - main[arm], axis=1) for p in paths], axis=0)))
+    plan's (paths as PinchPoints.path gives them)."""
+    return {arm: float(np.max(np.mean([np.linalg.norm(p[arm] - main[arm], axis=1) for p in others], axis=0)))
             for arm in ARMS}
 
 
@@ -64,10 +62,11 @@ class PlanView:
             for arm, handle in self.handles.items():
                 handle.points = segments(self.paths[arm])
             others = executor.alternatives(self.ticks)
-            self.spread = None if others is None or len(others) == 0 else spread(self.fk, plan, others)
+            paths = [] if others is None else [self.fk.path(o) for o in others]  # forward kinematics once a draw
+            self.spread = spread(self.paths, paths) if paths else None
             if self.spread is not None:
                 for arm, handle in self.spread_handles.items():
-                    handle.points = np.concatenate([segments(self.fk.path(o)[arm]) for o in others])
+                    handle.points = np.concatenate([segments(p[arm]) for p in paths])
                 self.readout.content = ("Plan spread, next second: " +
                                         ", ".join(f"{arm} {100 * d:.1f} cm" for arm, d in self.spread.items()))
             self.redrawn += 1
