@@ -50,15 +50,9 @@ def check_lane(cfg: PolicyConfig, ds: Dataset, where: Path) -> None:
 
 def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cfg: PolicyConfig) -> Iterator[dict]:
     """Endless training batches in the trainer's format, with the observation of the policy's lane."""
-    tasks_of = {n: r.segments() for n, r in sampler.readers.items()}
     while True:
         b = sampler.sample(batch_size, images=cfg.lane == "image")
-        instructions = []
-        for n, t in zip(b.round, b.frame, strict=True):
-            segs = tasks_of[int(n)]
-            ends = sampler.readers[int(n)].segment_ends()
-            task = int(segs[int(np.searchsorted(ends, t, side="right")), 4])
-            instructions.append(tasks[task] if task < len(tasks) else "")
+        instructions = [tasks[k] if k < len(tasks) else "" for k in b.task]
         observation = np.stack([b.images[c] for c in cfg.cameras], axis=1) if cfg.lane == "image" else \
             b.keypoints.astype(np.float32)
         yield {"observation": torch.from_numpy(observation), "instructions": instructions,

@@ -1,6 +1,6 @@
 """Training samples: (observation at t, action chunk a[t:t+H], padding mask), never crossing a segment end.
 
-States, keypoints, actions and the segment index of every committed frame of the chosen rounds are held
+States, keypoints, actions, the segment end and the task of every committed frame of the chosen rounds are held
 in memory (a few dozen floats each); images are read from zarr on demand (IMAGE_CHUNK frames per
 decompression, in threads). Per-round weights scale how often a round's frames are drawn (e.g. to up-weight
 intervention rounds), and `failed_weight` how often those of episodes that did not fold are (0 leaves them
@@ -23,13 +23,15 @@ from hgdagger.store.rounds import RoundReader
 class Batch:
     """images: camera -> (B, H, W, 3) uint8; state (B, 14); keypoints (B, 3K) or None (a dataset without
     them); actions (B, horizon, 14); mask (B, horizon) bool (False where the chunk ran past its segment's end
-    and was padded with the segment's last action); round (B,) and frame (B,) say where each sample came from."""
+    and was padded with the segment's last action); task (B,) is each sample's task index (Schema.tasks);
+    round (B,) and frame (B,) say where each sample came from."""
 
     images: dict[str, np.ndarray]
     state: np.ndarray
     keypoints: np.ndarray | None
     actions: np.ndarray
     mask: np.ndarray
+    task: np.ndarray
     round: np.ndarray
     frame: np.ndarray
 
@@ -56,7 +58,7 @@ class ChunkSampler:
         self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="hgdagger-sampler")
         self.readers = {n: dataset.reader(n) for n in rounds}
         self.cameras = dataset.schema.cameras
-        self.state, self.keypoints, self.action, self.seg_end = {}, {}, {}, {}
+        self.state, self.keypoints, self.action, self.seg_end, self.task = {}, {}, {}, {}, {}
         has_keypoints = bool(dataset.schema.keypoint_names)
         probs, index = [], []
         for n, r in self.readers.items():
@@ -67,8 +69,10 @@ class ChunkSampler:
                 self.keypoints[n] = r.read("observation.keypoints")
             self.action[n] = r.read("action")
             ends = r.segment_ends()
-            # For every frame, the end (exclusive) of the segment it belongs to.
-            self.seg_end[n] = np.repeat(ends, np.diff(np.concatenate([[0], ends])))
+            lengths = np.diff(np.concatenate([[0], ends]))
+            # For every frame, the end (exclusive) of the segment it belongs to, and that segment's task.
+            self.seg_end[n] = np.repeat(ends, lengths)
+            self.task[n] = np.repeat(r.segments()[:, 4], lengths)
             w = 1.0 if weights is None else float(weights.get(n, 1.0))
             if w < 0:
                 raise UsageError(f"round weight {w} for round {n} is negative.")
@@ -109,6 +113,7 @@ class ChunkSampler:
             keypoints=np.stack([self.keypoints[int(n)][int(t)] for n, t in pairs]) if self.keypoints else None,
             actions=np.stack([c[0] for c in chunks]),
             mask=np.stack([c[1] for c in chunks]),
+            task=np.array([self.task[int(n)][int(t)] for n, t in pairs], dtype=np.int64),
             round=pairs[:, 0].copy(),
             frame=pairs[:, 1].copy(),
         )
