@@ -9,12 +9,42 @@ from hgdagger.errors import UsageError
 from hgdagger.experts import FoldingExpert
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.kinematics import PinchPoints
+from hgdagger.operators import GatingConfig
 from hgdagger.operators.discrepancy import DiscrepancyConfig, calibrate_threshold, discrepancy
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.observation import GRIPPER_INDEX, HOME
 from hgdagger.session import Session
 
 CONFIG = SceneConfig(cameras=(), time_limit=12)  # the gates watch state; nothing to render
+
+
+class LettingGo:
+    """The expert, except that from `at` s on it commands both grippers open: mid-carry, the corners drop. Its
+    plan (`planned`, as PolicyController's) holds the latest action and shows the opening coming."""
+
+    name = "letting-go"
+
+    def __init__(self, at: float) -> None:
+        self.expert, self.at = FoldingExpert(scene_config=CONFIG), at
+        self.last, self.t = None, 0.0
+
+    def reset(self, scene: FoldingScene) -> None:
+        self.expert.reset(scene)
+
+    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
+        action = self.expert.action(scene)
+        if scene.t >= self.at - 1e-9:
+            action[list(GRIPPER_INDEX.values())] = 1.0
+        self.last, self.t = action, scene.t
+        return action
+
+    def planned(self, ticks: int) -> np.ndarray | None:
+        if self.last is None:
+            return None
+        plan = np.tile(self.last, (ticks, 1))
+        times = self.t + np.arange(1, ticks + 1) / CONFIG.control_hz
+        plan[np.ix_(times >= self.at - 1e-9, list(GRIPPER_INDEX.values()))] = 1.0
+        return plan
 
 
 class Drifting:
@@ -62,6 +92,15 @@ def test_the_discrepancy_gate_steps_in_on_a_drifting_policy_before_the_failure_r
     assert reason == "discrepancy" and backstop != "discrepancy"
     # 3 cm of departure held for 0.2 s: within about a second of the drift's start, long before a failure shows.
     assert 0.4 < early < 1.6 and late > early + 1.0, (early, late, backstop)
+
+
+def test_a_corner_let_go_mid_carry_is_caught_by_the_gripper_rule_before_it_drops(scene):
+    # Seed 3: both corners are held and on their arcs from about 1.3 s to 3.2 s.
+    t, reason = first_takeover(scene, LettingGo(at=2.0), "discrepancy", threshold=0.5)  # pinch rule out of play
+    assert reason == "gripper" and 2.0 - 0.2 - 1e-6 <= t < 2.0, (t, reason)  # seen 0.2 s ahead in the plan
+    assert all(scene.held(arm) is not None for arm in GRIPPER_INDEX)  # before a corner was let go
+    late, backstop = first_takeover(scene, LettingGo(at=2.0), "failure")
+    assert late > 2.5 and backstop != "gripper"
 
 
 def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):
@@ -112,3 +151,28 @@ def test_the_threshold_is_the_quantile_of_the_calibration_rollouts_discrepancy()
     assert expert["threshold"] == 0.0 and expert["ticks"] == 150  # 3 s of no departure at all (nothing folded)
     # Half of the drifting policy's 150 ticks depart further than its median: it grows after 0.4 s.
     assert drifting["ticks"] == 150 and drifting["threshold"] > 0.01 and drifting["folded"] == 0
+
+
+@pytest.mark.parametrize("gate", ["failure", "discrepancy"])
+def test_at_a_takeover_the_expert_that_watched_takes_the_controls_at_the_demonstrators_pace(scene, gate):
+    # The policy here is the expert itself (driving from the start), so the operator's first commands after a
+    # takeover mid-approach must be the ones that expert goes on to command. An expert started at the
+    # takeover instead begins its commanded point at the pose reached: it lags them by centimetres.
+    def takeover_gap(watching: bool) -> float:
+        operator = simulated_operator(gate, CONFIG, gating=GatingConfig(watching=watching))
+        policy = Drifting(until=0.0)  # the expert throughout
+        session = Session(scene, policy, operator, seed=3)
+        while scene.t < 0.3 - 1e-9:  # the arms swing out from home, the commanded points running ahead
+            operator.before_tick(scene, session.gate, session.policy)
+            session.tick()
+            operator.after_tick(session.last_action, session.gate)
+        session.take_over()
+        fk, gap = PinchPoints(CONFIG), 0.0
+        for _ in range(10):
+            expected = policy.expert.action(scene)
+            session.tick()
+            gap = max(gap, max(np.linalg.norm(fk(session.last_action)[a] - fk(expected)[a]) for a in GRIPPER_INDEX))
+        return gap
+
+    assert takeover_gap(watching=True) < 1e-6
+    assert takeover_gap(watching=False) > 0.01

@@ -6,9 +6,14 @@ points they command (forward kinematics) plus `gripper_scale` times the differen
 
 - While the policy drives, the scripted expert runs in the shadow every tick on the current state: its action
   is computed, not executed (it starts from the pose handed to the policy, and its phases follow the real
-  grippers and cloth). The operator takes over once the discrepancy between the policy's action and the
-  shadow's has stayed above `threshold` for `persist` s (reason "discrepancy"). The failure rules of the
-  failure gate (ScriptedOperator) stay as the backstop.
+  grippers and cloth); at a takeover it takes the controls (ScriptedOperator). The operator takes over once
+  the discrepancy between the policy's action and the shadow's has stayed above `threshold` for `persist` s
+  (reason "discrepancy"), or as soon as the policy's plan for the next `lookahead` s lets a corner go while
+  the expert is still carrying it, or closes a gripper while the expert is still on its way down to the
+  corner (reason "gripper"). A gripper acts at once and cannot be undone (a corner let go falls, a close
+  too high misses), so waiting for the pinch points to part would be too late; the policy's plan, which a
+  person sees drawn in the UI, shows it coming. The failure rules of the failure gate (ScriptedOperator)
+  stay as the backstop.
 - In control, the policy keeps planning in the shadow, restarted from the current state every `persist` s,
   and the operator hands back at a rest point (no gripper holding) after `min_control` s once a whole such
   window of the policy's proposals stayed within `release_ratio` x threshold of the operator's own commands
@@ -31,6 +36,7 @@ from hgdagger.experts.folding import FoldingExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
 from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.grasp import RELEASE_OPENING
 from hgdagger.scene.observation import GRIPPER_INDEX
 from hgdagger.scene.sim import FoldingScene, StepInfo
 
@@ -43,13 +49,14 @@ class DiscrepancyConfig:
 
     threshold: float = 0.05
     persist: float = 0.2
+    lookahead: float = 0.2
     release_ratio: float = 0.25
     gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
     quantile: float = 0.95
 
     def __post_init__(self) -> None:
-        if min(self.threshold, self.persist, self.gripper_scale) <= 0:
-            raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
+        if min(self.threshold, self.persist, self.lookahead, self.gripper_scale) <= 0:
+            raise UsageError("discrepancy gate: threshold, persist, lookahead and gripper_scale must be positive.")
         if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
             raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
 
@@ -67,16 +74,14 @@ class DiscrepancyOperator(ScriptedOperator):
     def __init__(self, config: DiscrepancyConfig | None = None, gating: GatingConfig | None = None,
                  scene_config: SceneConfig | None = None) -> None:
         self.gate = config or DiscrepancyConfig()
-        self.shadow = FoldingExpert(scene_config=scene_config)
         self.fk = PinchPoints(scene_config)
         super().__init__(gating, scene_config)
 
     def start_episode(self) -> None:
         super().start_episode()
-        self._shadow_synced = False
-        self._shadow_action: np.ndarray | None = None
         self._proposal: np.ndarray | None = None
         self._above_since: float | None = None
+        self._gripper_early = False
         self._window_start, self._window_max, self._agreed = 0.0, 0.0, False
         self.last = 0.0  # the latest tick's discrepancy
         self._t = 0.0
@@ -88,7 +93,7 @@ class DiscrepancyOperator(ScriptedOperator):
 
     def release(self) -> None:
         super().release()
-        self._shadow_synced, self._above_since = False, None  # the shadow starts again from the handed-back pose
+        self._above_since, self._gripper_early = None, False
 
     # -- watching --------------------------------------------------------------------------------------------
     def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
@@ -99,13 +104,29 @@ class DiscrepancyOperator(ScriptedOperator):
                 self._policy_restart = False
             self._proposal = policy.action(scene)
             return
-        if not self._shadow_synced:
-            self.shadow.reset(scene)
-            self._shadow_synced = True
-        self._shadow_action = self.shadow.action(scene)
+        super().before_tick(scene, gate, policy)
+        self._gripper_early = self._premature_gripper(scene, policy)
+
+    def _premature_gripper(self, scene: FoldingScene, policy) -> bool:
+        """Whether the policy's plan opens a gripper on a corner the expert is carrying, or closes one the
+        expert is still bringing down, within `lookahead` s."""
+        planned = getattr(policy, "planned", None)
+        plan = planned(max(1, round(self.gate.lookahead * scene.config.control_hz))) if planned else None
+        if plan is None or not len(plan):
+            return False
+        for arm, i in GRIPPER_INDEX.items():
+            phase, opens = self.shadow.arms[arm].phase, plan[:, i] >= RELEASE_OPENING
+            if scene.held(arm) is not None and phase == "arc" and opens.any():
+                return True
+            if scene.command[i] >= RELEASE_OPENING and phase in ("approach", "descend") and not opens.all():
+                return True
+        return False
+
+    def _runs_shadow(self) -> bool:
+        return True  # the gate compares the policy with it, whoever's hands take over
 
     def after_tick(self, executed: np.ndarray, gate: bool) -> None:
-        other = self._proposal if gate else self._shadow_action
+        other = self._proposal if gate else self.shadow_action
         if other is None:
             return
         self.last = d = discrepancy(self.fk, executed, other, self.gate.gripper_scale)
@@ -122,6 +143,8 @@ class DiscrepancyOperator(ScriptedOperator):
     # -- judging ---------------------------------------------------------------------------------------------
     def _takeover_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
         backstop = super()._takeover_reason(scene, info)
+        if self._gripper_early:
+            return "gripper"
         if self._above_since is not None and scene.t - self._above_since >= self.gate.persist - 1e-9:
             return "discrepancy"
         return backstop

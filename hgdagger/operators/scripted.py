@@ -12,7 +12,16 @@ over when the policy is off track, for the first of these reasons:
 This is the failure gate (`--gate failure`); the discrepancy gate (discrepancy.py) steps in earlier, on the
 policy's commanded motion, and keeps these rules as its backstop.
 
-Once in control (the expert drives from the robot's current pose, see FoldingExpert.reset), it hands back
+Its hands are the expert that has been watching: while the policy drives, the expert runs in the shadow every
+tick (its action computed, not executed), and at a takeover that same expert takes the controls, with its
+phases and its commanded pinch points as they are (`watching`). An expert started afresh at the takeover
+begins its commanded point at the pose reached and so moves at about half the demonstrator's pace (the lead
+of its commands over the joint state: 0.05 rad against 0.09 in a carry, measured on a round); its labels would
+teach the policy to move slower than the demonstrations do. The watching expert starts from the episode's
+first state and again from each handed-back pose (FoldingExpert.reset); `watching=False` starts one afresh
+at every takeover instead.
+
+Once in control, it hands back
 only at a rest point, with neither gripper holding the cloth (the policy is never handed a carry half done):
 after at least `min_control` s as soon as progress has risen by `recover_gain` since the take-over and the
 cloth is back within `drift_limit`, unless the fold is nearly done (progress at least `finish_at`: the
@@ -54,9 +63,10 @@ class GatingConfig:
     finish_at: float = 0.9
     max_control: float = 8.0
     lost_time: float = 1.0
+    watching: bool = True  # the hands are the expert that watched (see the module's docstring)
 
     def __post_init__(self) -> None:
-        bad = [f.name for f in fields(self) if getattr(self, f.name) <= 0]
+        bad = [f.name for f in fields(self) if f.type != "bool" and getattr(self, f.name) <= 0]
         if bad:
             raise UsageError(f"gating parameters must be positive: {', '.join(bad)}.")
         if self.max_control < self.min_control:
@@ -70,7 +80,8 @@ class ScriptedOperator:
 
     def __init__(self, config: GatingConfig | None = None, scene_config: SceneConfig | None = None) -> None:
         self.config = config or GatingConfig()
-        self.expert = FoldingExpert(scene_config=scene_config)
+        self.expert = FoldingExpert(scene_config=scene_config)  # the hands
+        self.shadow = FoldingExpert(scene_config=scene_config)  # the expert watching the policy
         self.reason = ""
         self.start_episode()
 
@@ -79,10 +90,15 @@ class ScriptedOperator:
         self._empty_since: dict[str, float | None] = dict.fromkeys(ARMS)
         self._control_since, self._progress_at_takeover = 0.0, 0.0
         self._lost_since: float | None = None
+        self._watching = False  # whether the shadow has run since the policy took the controls
+        self.shadow_action: np.ndarray | None = None  # the watching expert's latest action (not executed)
 
     # -- the human's hands -----------------------------------------------------------------------------------
     def take_control(self, scene: FoldingScene) -> None:
-        self.expert.reset(scene)
+        if self.config.watching and self._watching:
+            self.expert, self.shadow = self.shadow, self.expert  # the expert that watched takes the controls
+        else:
+            self.expert.reset(scene)
         self._control_since = scene.t
         self._progress_at_takeover = scene.outcome().progress
 
@@ -90,7 +106,7 @@ class ScriptedOperator:
         return self.expert.action(scene)
 
     def release(self) -> None:
-        pass
+        self._watching = False  # the expert starts watching again from the handed-back pose
 
     # -- the human's judgement -------------------------------------------------------------------------------
     def decide(self, scene: FoldingScene, info: StepInfo | None, gate: bool) -> str | None:
@@ -152,9 +168,19 @@ class ScriptedOperator:
             reason = "cloth at the edge"
         return reason
 
-    # -- watching (the failure rules need no more than the state) ---------------------------------------------
+    # -- watching --------------------------------------------------------------------------------------------
     def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
-        """Called with the state about to be stepped and who drives it; the failure rules need nothing."""
+        """Called with the state about to be stepped and who drives it: while the policy drives, the expert
+        computes what it would do (`shadow_action`)."""
+        if gate or not self._runs_shadow():
+            return
+        if not self._watching:
+            self.shadow.reset(scene)
+            self._watching = True
+        self.shadow_action = self.shadow.action(scene)
+
+    def _runs_shadow(self) -> bool:
+        return self.config.watching
 
     def after_tick(self, executed: np.ndarray, gate: bool) -> None:
         """Called with the action that was executed; the failure rules need nothing."""
