@@ -104,10 +104,6 @@ class PolicyController:
                 self.generator = torch.Generator().manual_seed(int(scene.seed or 0))
             self._seeded_for = scene.seed
 
-    def planned(self, ticks: int) -> np.ndarray | None:
-        """The next `ticks` actions of the current chunk (None before the first): what the policy is about to do."""
-        return None if self.executor is None else self.executor.plan(ticks)
-
     def action(self, scene: FoldingScene, observe: Callable[[], Observation] | None = None) -> np.ndarray:
         if self.executor is None or self.last is None:
             self.reset(scene)

@@ -18,35 +18,6 @@ from hgdagger.session import Session
 CONFIG = SceneConfig(cameras=(), time_limit=12)  # the gates watch state; nothing to render
 
 
-class LettingGo:
-    """The expert, except that from `at` s on it commands both grippers open: mid-carry, the corners drop. Its
-    plan (`planned`, as PolicyController's) holds the latest action and shows the opening coming."""
-
-    name = "letting-go"
-
-    def __init__(self, at: float) -> None:
-        self.expert, self.at = FoldingExpert(scene_config=CONFIG), at
-        self.last, self.t = None, 0.0
-
-    def reset(self, scene: FoldingScene) -> None:
-        self.expert.reset(scene)
-
-    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
-        action = self.expert.action(scene)
-        if scene.t >= self.at - 1e-9:
-            action[list(GRIPPER_INDEX.values())] = 1.0
-        self.last, self.t = action, scene.t
-        return action
-
-    def planned(self, ticks: int) -> np.ndarray | None:
-        if self.last is None:
-            return None
-        plan = np.tile(self.last, (ticks, 1))
-        times = self.t + np.arange(1, ticks + 1) / CONFIG.control_hz
-        plan[np.ix_(times >= self.at - 1e-9, list(GRIPPER_INDEX.values()))] = 1.0
-        return plan
-
-
 class Drifting:
     """The expert, with its left waist joint drifting off at 0.2 rad/s from 0.4 s on (until `until` s, if given,
     after which it is the expert again): the arm heads ever further from where the expert would take it."""
@@ -92,15 +63,6 @@ def test_the_discrepancy_gate_steps_in_on_a_drifting_policy_before_the_failure_r
     assert reason == "discrepancy" and backstop != "discrepancy"
     # 3 cm of departure held for 0.2 s: within about a second of the drift's start, long before a failure shows.
     assert 0.4 < early < 1.6 and late > early + 1.0, (early, late, backstop)
-
-
-def test_a_corner_let_go_mid_carry_is_caught_by_the_gripper_rule_before_it_drops(scene):
-    # Seed 3: both corners are held and on their arcs from about 1.3 s to 3.2 s.
-    t, reason = first_takeover(scene, LettingGo(at=2.0), "discrepancy", threshold=0.5)  # pinch rule out of play
-    assert reason == "gripper" and 2.0 - 0.2 - 1e-6 <= t < 2.0, (t, reason)  # seen 0.2 s ahead in the plan
-    assert all(scene.held(arm) is not None for arm in GRIPPER_INDEX)  # before a corner was let go
-    late, backstop = first_takeover(scene, LettingGo(at=2.0), "failure")
-    assert late > 2.5 and backstop != "gripper"
 
 
 def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):

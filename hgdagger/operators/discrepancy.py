@@ -8,12 +8,7 @@ points they command (forward kinematics) plus `gripper_scale` times the differen
   is computed, not executed (it starts from the pose handed to the policy, and its phases follow the real
   grippers and cloth); at a takeover it takes the controls (ScriptedOperator). The operator takes over once
   the discrepancy between the policy's action and the shadow's has stayed above `threshold` for `persist` s
-  (reason "discrepancy"), or as soon as the policy's plan for the next `lookahead` s lets a corner go while
-  the expert is still carrying it, or closes a gripper while the expert is still on its way down to the
-  corner (reason "gripper"). A gripper acts at once and cannot be undone (a corner let go falls, a close
-  too high misses), so waiting for the pinch points to part would be too late; the policy's plan, which a
-  person sees drawn in the UI, shows it coming. The failure rules of the failure gate (ScriptedOperator)
-  stay as the backstop.
+  (reason "discrepancy"). The failure rules of the failure gate (ScriptedOperator) stay as the backstop.
 - In control, the policy keeps planning in the shadow, restarted from the current state every `persist` s,
   and the operator hands back at a rest point (no gripper holding) after `min_control` s once a whole such
   window of the policy's proposals stayed within `release_ratio` x threshold of the operator's own commands
@@ -36,7 +31,6 @@ from hgdagger.experts.folding import FoldingExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
 from hgdagger.scene.config import SceneConfig
-from hgdagger.scene.grasp import RELEASE_OPENING
 from hgdagger.scene.observation import GRIPPER_INDEX
 from hgdagger.scene.sim import FoldingScene, StepInfo
 
@@ -49,14 +43,13 @@ class DiscrepancyConfig:
 
     threshold: float = 0.05
     persist: float = 0.2
-    lookahead: float = 0.2
     release_ratio: float = 0.25
     gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
     quantile: float = 0.95
 
     def __post_init__(self) -> None:
-        if min(self.threshold, self.persist, self.lookahead, self.gripper_scale) <= 0:
-            raise UsageError("discrepancy gate: threshold, persist, lookahead and gripper_scale must be positive.")
+        if min(self.threshold, self.persist, self.gripper_scale) <= 0:
+            raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
         if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
             raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
 
@@ -81,7 +74,6 @@ class DiscrepancyOperator(ScriptedOperator):
         super().start_episode()
         self._proposal: np.ndarray | None = None
         self._above_since: float | None = None
-        self._gripper_early = False
         self._window_start, self._window_max, self._agreed = 0.0, 0.0, False
         self.last = 0.0  # the latest tick's discrepancy
         self._t = 0.0
@@ -93,7 +85,7 @@ class DiscrepancyOperator(ScriptedOperator):
 
     def release(self) -> None:
         super().release()
-        self._above_since, self._gripper_early = None, False
+        self._above_since = None
 
     # -- watching --------------------------------------------------------------------------------------------
     def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
@@ -105,22 +97,6 @@ class DiscrepancyOperator(ScriptedOperator):
             self._proposal = policy.action(scene)
             return
         super().before_tick(scene, gate, policy)
-        self._gripper_early = self._premature_gripper(scene, policy)
-
-    def _premature_gripper(self, scene: FoldingScene, policy) -> bool:
-        """Whether the policy's plan opens a gripper on a corner the expert is carrying, or closes one the
-        expert is still bringing down, within `lookahead` s."""
-        planned = getattr(policy, "planned", None)
-        plan = planned(max(1, round(self.gate.lookahead * scene.config.control_hz))) if planned else None
-        if plan is None or not len(plan):
-            return False
-        for arm, i in GRIPPER_INDEX.items():
-            phase, opens = self.shadow.arms[arm].phase, plan[:, i] >= RELEASE_OPENING
-            if scene.held(arm) is not None and phase == "arc" and opens.any():
-                return True
-            if scene.command[i] >= RELEASE_OPENING and phase in ("approach", "descend") and not opens.all():
-                return True
-        return False
 
     def _runs_shadow(self) -> bool:
         return True  # the gate compares the policy with it, whoever's hands take over
@@ -143,8 +119,6 @@ class DiscrepancyOperator(ScriptedOperator):
     # -- judging ---------------------------------------------------------------------------------------------
     def _takeover_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
         backstop = super()._takeover_reason(scene, info)
-        if self._gripper_early:
-            return "gripper"
         if self._above_since is not None and scene.t - self._above_since >= self.gate.persist - 1e-9:
             return "discrepancy"
         return backstop
