@@ -14,12 +14,12 @@ policy's commanded motion, and keeps these rules as its backstop.
 
 Its hands are the expert that has been watching: while the policy drives, the expert runs in the shadow every
 tick (its action computed, not executed), and at a takeover that same expert takes the controls, with its
-phases and its commanded pinch points as they are (`watching`). An expert started afresh at the takeover
-begins its commanded point at the pose reached and so moves at about half the demonstrator's pace (the lead
-of its commands over the joint state: 0.05 rad against 0.09 in a carry, measured on a round); its labels would
-teach the policy to move slower than the demonstrations do. The watching expert starts from the episode's
-first state and again from each handed-back pose (FoldingExpert.reset); `watching=False` starts one afresh
-at every takeover instead.
+phases and its commanded pinch points as they are (`watching`), so its labels are the demonstrator's. An
+expert started afresh at the takeover guesses its phase from the state and begins its commanded point at the
+pose reached (in the swing out from home its commands trail the running expert's by up to 20 cm); its labels
+did twice the harm to a round (docs/benchmarks.md). The watching expert starts from the episode's first
+state and again from each handed-back pose (FoldingExpert.reset); `watching=False` starts one afresh at every
+takeover instead.
 
 Once in control, it hands back
 only at a rest point, with neither gripper holding the cloth (the policy is never handed a carry half done):
