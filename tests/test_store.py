@@ -27,11 +27,11 @@ def obs(step: int, value: float = 0.0) -> Observation:
     return Observation(images, np.full(14, value), "fold", step / 50)
 
 
-def record(ds: Dataset, round_number: int, episodes: list[list[int]]) -> None:
+def record(ds: Dataset, round_number: int, episodes: list[list[int]], instructions: list[str] | None = None) -> None:
     """Each episode is a list of gates; frame values encode (episode, step)."""
     with Recorder(ds, round_number, policy="test") as rec:
         for e, gs in enumerate(episodes):
-            rec.begin_episode(100 + e, "fold")
+            rec.begin_episode(100 + e, instructions[e] if instructions else "fold")
             for t, g in enumerate(gs):
                 rec.add_step(obs(t, 1000 * e + t), np.full(14, 1000 * e + t), bool(g))
             rec.end_episode(e % 2 == 0, len(gs) / 50)
@@ -126,6 +126,16 @@ def test_sampler_chunks_never_cross_a_segment_end(ds):
     assert batch.images["top"].shape == (16, 24, 32, 3) and batch.actions.shape == (16, 5, 14)
     for i in range(16):  # images and states are the frame's own
         assert batch.images["top"][i, 0, 0, 0] == int(batch.state[i, 0]) % 256
+
+
+def test_each_sample_carries_the_task_of_its_own_segment(ds):
+    record(ds, 0, [[1] * 6, [1, 1, 0, 1, 1, 1], [1] * 4], instructions=["fold", "fold it twice", "fold"])
+    sampler = ChunkSampler(ds, [0], horizon=3, seed=0)
+    batch = sampler.sample(200, images=False)
+    episode = batch.state[:, 0] // 1000  # obs() encodes (episode, step) in the state
+    tasks = [ds.schema.tasks[k] for k in batch.task]
+    assert set(episode) == {0, 1, 2}
+    assert all(t == ("fold it twice" if e == 1 else "fold") for e, t in zip(episode, tasks, strict=True))
 
 
 def test_sampler_round_weights(ds):
