@@ -24,7 +24,8 @@ CAMERAS_HELP = ("Render and record the three cameras (--no-cameras: only the joi
                 "for the state lane; default: as the dataset was recorded).")
 GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of failure) or 'discrepancy' (when "
              "the policy's commanded motion departs from the expert's).")
-PRESET_HELP = "Policy preset: 'tiny' (the image lane) or 'state' (the low-dimensional lane; renders no camera)."
+PRESET_HELP = ("Policy preset: 'tiny' (the image lane), 'state' (the low-dimensional lane; renders no camera) or "
+               "'state-wide' (that lane at the tiny width).")
 FAILED_WEIGHT_HELP = ("Draw each frame of an episode that did not fold this many times as often as one of an "
                       "episode that did (0 leaves them out); 1 = plain.")
 
