@@ -93,8 +93,7 @@ PRESETS: dict[str, PolicyConfig] = {
                                                   intermediate_size=128)),
     # The state lane at the tiny preset's width: twice the state preset's, for a learner that must fit both
     # the demonstrations and the operator's recoveries.
-    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5,
-                               backbone=BackboneConfig(heads=4, kv_heads=2, head_dim=32)),
+    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),
