@@ -15,9 +15,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from hgdagger.errors import unknown_name
+from hgdagger.errors import UsageError, unknown_name
 from hgdagger.experts import FoldingExpert
 from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.garments import get_task
 from hgdagger.scene.sim import FoldingScene
 
 
@@ -67,18 +68,30 @@ def _replay(scene: FoldingScene, episodes: list[tuple[int, list[np.ndarray]]], r
     return elapsed
 
 
-def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None = None) -> dict:
-    """Real-time factors of physics alone and physics + three views over `seconds` of simulated time."""
-    config = config or SceneConfig()
+def _physics_and_views(config: SceneConfig, seed: int, seconds: float) -> tuple[list, float, float]:
+    """Expert episodes of `seconds` in the scene of `config`, and the wall times of replaying them without
+    and with the views."""
     scene = FoldingScene(config)
     try:
         episodes = _record(scene, seed, seconds)
-        ticks = sum(len(actions) for _, actions in episodes)
-        sim_time = ticks / config.control_hz
-        physics = _replay(scene, episodes, render=False)
-        full = _replay(scene, episodes, render=True)
+        return episodes, _replay(scene, episodes, render=False), _replay(scene, episodes, render=True)
     finally:
         scene.close()
+
+
+def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None = None, task: str = "towel") -> dict:
+    """Real-time factors of physics alone and physics + three views over `seconds` of simulated time; for a
+    task other than the towel, the towel's measured in the same run beside it."""
+    config = replace(config or SceneConfig(), task=task)
+    episodes, physics, full = _physics_and_views(config, seed, seconds)
+    ticks = sum(len(actions) for _, actions in episodes)
+    sim_time = ticks / config.control_hz
+    towel = {}
+    if task != "towel":
+        towel_episodes, _, towel_full = _physics_and_views(replace(config, task="towel"), seed, seconds)
+        towel_rtf = sum(len(a) for _, a in towel_episodes) / config.control_hz / towel_full
+        towel = {"towel_physics_views_rtf": towel_rtf, "physics_views_rtf_over_towel": sim_time / full / towel_rtf,
+                 "goal_over_towel": 0.8}
     # The same replay with the shipped (undecimated) visual meshes: what decimation buys.
     shipped = FoldingScene(replace(config, visual_keep=1.0))
     try:
@@ -87,6 +100,7 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
         shipped.close()
     return {
         "benchmark": "sim",
+        "task": task,
         "sim_seconds": sim_time,
         "ticks": ticks,
         "episodes": len(episodes),
@@ -101,6 +115,7 @@ def bench_sim(seconds: float = 10.0, seed: int = 0, config: SceneConfig | None =
         "tick_ms_physics": 1000 * physics / ticks,
         "tick_ms_physics_views": 1000 * full / ticks,
         "goal_physics_views_rtf": 2.0,
+        **towel,
         "peak_memory_mb": peak_memory_mb(),
         "machine": machine(),
     }
@@ -339,8 +354,15 @@ BENCHMARKS: dict[str, Callable[..., dict]] = {"sim": bench_sim, "store": bench_s
                                               "chain": bench_chain}
 
 
-def run_benchmark(name: str, seconds: float | None = None) -> dict:
-    """Run benchmark `name`; `seconds` shortens or lengthens the simulated time where it applies."""
+def run_benchmark(name: str, seconds: float | None = None, task: str | None = None) -> dict:
+    """Run benchmark `name`; `seconds` shortens or lengthens the simulated time where it applies; `task`
+    (sim only) measures that garment beside the towel."""
     if name not in BENCHMARKS:
         raise unknown_name("benchmark", name, BENCHMARKS)
-    return BENCHMARKS[name]() if seconds is None else BENCHMARKS[name](seconds=seconds)
+    kwargs: dict = {} if seconds is None else {"seconds": seconds}
+    if task is not None:
+        if name != "sim":
+            raise UsageError(f"--task applies to `bench sim` only, not `bench {name}`; drop it.")
+        get_task(task)
+        kwargs["task"] = task
+    return BENCHMARKS[name](**kwargs)

@@ -662,12 +662,14 @@ def bench(
     name: Annotated[str, typer.Argument(help="Benchmark name: sim, store, policy, executor, session, "
                                                       "chain.")],
     seconds: Annotated[float | None, typer.Option(min=0.5, help="Simulated seconds to measure over.")] = None,
+    task: Annotated[str | None, typer.Option(help="`bench sim` only: measure this task's garment, beside the "
+                                             "towel in the same run.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Run a benchmark; it prints the measured figures and their ratio against its baseline."""
     from hgdagger.bench import run_benchmark
 
-    result = run_benchmark(name, seconds)
+    result = run_benchmark(name, seconds, task)
 
     def render(r: dict) -> None:
         for key, value in r.items():

@@ -49,6 +49,8 @@ def test_eval_with_a_shorter_time_limit_ends_episodes_there_and_counts_failures_
         (["eval", "--policy", "/no/such/ckpt"], "no checkpoint at"),
         (["eval", "--time-limit", "0"], "time limit 0 s is not positive"),
         (["bench", "physics"], "unknown benchmark 'physics'"),
+        (["bench", "sim", "--task", "sock"], "unknown task 'sock'"),
+        (["bench", "store", "--task", "shirt"], "--task applies to `bench sim` only"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(args, needle):
@@ -67,6 +69,14 @@ def test_bench_sim_reports_both_real_time_factors():
     assert out["sim_seconds"] == 2.0 and out["ticks"] == 100 and out["episodes"] == 1
     assert out["physics_rtf"] > out["physics_views_rtf"] > 0  # rendering three views costs time
     assert out["peak_memory_mb"] > 0 and out["image_size"] == [240, 320]
+
+
+def test_bench_sim_measures_a_garment_beside_the_towel():
+    r = hgdagger("bench", "sim", "--task", "shirt", "--seconds", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["task"] == "shirt" and out["ticks"] == 50
+    assert out["physics_views_rtf_over_towel"] == pytest.approx(out["physics_views_rtf"] / out["towel_physics_views_rtf"])
 
 
 def test_bench_chain_projects_both_lanes_chains_from_their_measured_unit_costs():

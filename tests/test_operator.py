@@ -37,7 +37,7 @@ class Overshoot:
         dt, g = 1.0 / scene.config.control_hz, scene.task.garment
         targets = {}
         for move in scene.task.moves:
-            start, end = (scene.reference[g.vertex(g.corner(c))] for c in (move.grasp, move.onto))
+            start, end = (scene.reference[g.keypoint(c)] for c in (move.grasp, move.onto))
             way = (end - start) / np.linalg.norm(end - start)
             self.pulling[move.arm] = self.pulling[move.arm] + 0.2 * dt * way
             targets[move.arm] = PinchTarget(self.pulling[move.arm], top_down(move.arm, self.pulling[move.arm]), 0.0)

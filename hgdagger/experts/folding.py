@@ -19,6 +19,7 @@ start does: the operator's labels at a takeover must agree with the demonstratio
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -26,11 +27,14 @@ from hgdagger.errors import UsageError
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Move
-from hgdagger.scene.metrics import FoldOutcome
+from hgdagger.scene.grasp import RELEASE_OPENING
+from hgdagger.scene.metrics import LAID_HEIGHT, LAYER, FoldOutcome, staged_layouts
 from hgdagger.scene.mjcf import ARMS, CLOTH_HEIGHT
+from hgdagger.scene.observation import GRIPPER_INDEX
 from hgdagger.scene.sim import FoldingScene
 
 RELEASE_ANGLE = 0.3  # rad left on the carry arc within which fingers seen opening are letting go
+CARRY_PHASES = ("arc", "settle", "lift", "release")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -39,6 +43,7 @@ class ExpertConfig:
 
     hover: float = 0.06
     carry_height: float = 0.08  # apex of the carry arc
+    arc_ratio: float = 0.7  # a short fold's apex is at most this share of its arc's radius (a sleeve's, say)
     reach: float = 0.96  # share of the fold's half-length the arc spans (slack for the hanging cloth)
     place_height: float = 0.016
     grasp_height: float = 0.015  # pinch point above the table when closing (fingertips 8 mm lower)
@@ -48,6 +53,8 @@ class ExpertConfig:
     dwell: float = 0.3  # s at rest at the bottom, open, before closing: the close never overlaps the descent
     close_time: float = 0.35
     release_time: float = 0.25
+    release_lift: float = 0.01  # m the pinch rises, still closed, before the fingers open
+    let_go_opening: float = 0.8  # an arm that let go waits in place until its fingers are this open
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
     done_margin: float = 0.0  # a laid corner this far inside the task's tolerance needs no more work
     started_at: float = 0.3  # share of the way to its target after which a fold counts as under way
@@ -59,11 +66,27 @@ class ExpertConfig:
             raise UsageError("the expert's dwell before closing must not be negative.")
 
 
+class _Job(NamedTuple):
+    """An arm's job: its kind, the vertex to handle, where its carry aims (3,), where it is laid (3,),
+    where a fold's carry starts (3,; None: from where the vertex is picked), and the stage it belongs to."""
+
+    kind: str
+    vertex: int
+    dest: np.ndarray
+    final: np.ndarray
+    origin: np.ndarray | None
+    stage: int = -1
+
+
+_RETREAT = _Job("retreat", -1, np.zeros(3), np.zeros(3), None)
+
+
 @dataclass
 class _Arm:
     """Per-arm controller state: the current job, its phase, the phase's start time, the commanded pinch."""
 
     job: str = "idle"
+    stage: int = -1
     phase: str = ""
     since: float = 0.0
     pinch: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -86,57 +109,89 @@ class FoldingExpert:
         self.ik.set_joints(scene.command)
         self.arms = {a: _Arm(pinch=self.ik.pinch_pose(a)[0], opening=scene.openings()[a], since=scene.t)
                      for a in ARMS}
+        for a, st in self.arms.items():
+            # Fingers commanded open and still opening, holding nothing, are letting go: wait in place as the
+            # expert that let go would.
+            opening = scene.command[GRIPPER_INDEX[a]] > RELEASE_OPENING and st.opening < self.config.let_go_opening
+            if opening and not scene.layers(a):
+                st.phase = "release"
 
     # -- deciding ------------------------------------------------------------------------------------------
-    def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, tuple[str, int, np.ndarray, np.ndarray]]:
-        """Per arm, from the state alone: (job, vertex to handle, where its carry aims (3,), where it is laid (3,))."""
+    def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, _Job]:
+        """Per arm, from the state alone, the job of the stage being folded: the last stage already under way,
+        or else the first one with work left."""
         task, g, cfg = scene.task, scene.task.garment, self.config
-        jobs: dict[str, tuple[str, int, np.ndarray, np.ndarray]] = {}
-        for stage in task.stages:
+        layouts = staged_layouts(task, scene.reference)
+        # A stage is under way while one of its keypoints is held by an arm working on it: its carry may move
+        # an earlier stage's pairs (they travel with it), which must not send the arms back to that stage. (A
+        # later stage may grasp a keypoint an earlier one carried, so what is held alone does not tell which
+        # stage it is for; nor does geometry, since an earlier fold pulls a later one's keypoints closer.)
+        begun = [k for k, stage in enumerate(task.stages)
+                 if any(g.keypoint(m.grasp) in scene.layers(m.arm) and self._stage_of(m.arm) == k for m in stage)]
+        jobs: dict[str, _Job] = {}
+        for k in range(max(begun, default=0), len(task.stages)):
             restores, folds = {}, {}
-            for move in stage:
-                a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
-                misplaced = np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > cfg.restore_at
-                if scene.held(move.arm) == b or (misplaced and not self._started(scene, verts, move)):
-                    restores[move.arm] = ("restore", b, scene.reference[b], scene.reference[b])
-                elif not self._laid(scene, verts, move):
-                    # The carry aims at the anchor's reference place, not where it is now (chasing an anchor
+            for move in task.stages[k]:
+                a, b = g.keypoint(move.grasp), g.keypoint(move.onto)
+                place = layouts[k][b]
+                # A later stage's anchors lie by folded layers, which picking them up disturbs: put one back
+                # only once it is beyond what the success check allows.
+                limit = cfg.restore_at if k == 0 else task.drift
+                misplaced = np.linalg.norm(verts[b, :2] - place[:2]) > limit
+                if b in scene.layers(move.arm) or (misplaced and not self._started(scene, verts, move, layouts[k])):
+                    restores[move.arm] = _Job("restore", b, place, place, None, k)
+                elif not self._laid(scene, verts, move, k):
+                    # The carry aims at the anchor's ideal place, not where it is now (chasing an anchor
                     # that the fold drags would drag it further); the last few cm go onto the anchor itself.
-                    folds[move.arm] = ("fold", a, scene.reference[b], verts[b])
+                    folds[move.arm] = _Job("fold", a, place, verts[b], layouts[k][a], k)
             # Every anchor of a stage is in place before any of its folds begins; idle arms stand back.
             if restores or folds:
                 jobs.update(restores or folds)
                 break
         return jobs
 
-    def _started(self, scene: FoldingScene, verts: np.ndarray, move: Move) -> bool:
+    def _started(self, scene: FoldingScene, verts: np.ndarray, move: Move, layout: np.ndarray) -> bool:
         """Whether the fold `move` is under way: its anchor then lies under the top layer, and restoring the
-        anchor would undo the fold."""
+        anchor would undo the fold. `layout` is the ideal layout before the move's stage."""
+        a = scene.task.garment.keypoint(move.grasp)
+        return a in scene.layers(move.arm) or self._folded(scene, verts, move, layout) > self.config.started_at
+
+    def _stage_of(self, arm: str) -> int:
+        """The stage `arm` is working on (-1 before its first job)."""
+        return self.arms[arm].stage if arm in self.arms else -1
+
+    def _folded(self, scene: FoldingScene, verts: np.ndarray, move: Move, layout: np.ndarray) -> float:
+        """How far the move's keypoint has come towards its target, as a share of the way (1: on it)."""
         g = scene.task.garment
-        a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
-        span = max(float(np.linalg.norm(scene.reference[a, :2] - scene.reference[b, :2])), 1e-6)
-        folded = 1.0 - float(np.linalg.norm(verts[a, :2] - verts[b, :2])) / span
-        return scene.held(move.arm) == a or folded > self.config.started_at
+        a, b = g.keypoint(move.grasp), g.keypoint(move.onto)
+        span = max(float(np.linalg.norm(layout[a, :2] - layout[b, :2])), 1e-6)
+        return 1.0 - float(np.linalg.norm(verts[a, :2] - verts[b, :2])) / span
 
     def lost(self, scene: FoldingScene, outcome: FoldOutcome) -> bool:
         """Whether the fold can no longer succeed by this expert's means: an anchor lies past the task's drift
-        limit under a fold already under way, or every corner is laid on an edge narrowed past `width_kept`."""
+        limit under a fold already under way, or every keypoint is laid on targets narrowed past `width_kept`."""
         task, verts = scene.task, scene.cloth()
         g = task.garment
-        for move in task.moves:
-            b = g.vertex(g.corner(move.onto))
-            if (np.linalg.norm(verts[b, :2] - scene.reference[b, :2]) > task.drift
-                    and self._started(scene, verts, move)):
-                return True
-        return outcome.width_ratio < task.width_kept and all(self._laid(scene, verts, m) for m in task.moves)
+        layouts = staged_layouts(task, scene.reference)
+        for k, stage in enumerate(task.stages):
+            for move in stage:
+                b = g.keypoint(move.onto)
+                if (np.linalg.norm(verts[b, :2] - layouts[k][b, :2]) > task.drift
+                        and self._started(scene, verts, move, layouts[k])):
+                    return True
+        laid = all(self._laid(scene, verts, m, k) for k, stage in enumerate(task.stages) for m in stage)
+        return outcome.width_ratio < task.width_kept and laid
 
-    def _laid(self, scene: FoldingScene, verts: np.ndarray, move: Move) -> bool:
+    def _laid(self, scene: FoldingScene, verts: np.ndarray, move: Move, stage: int) -> bool:
+        """Whether the move's keypoint lies released on its target. One held again by an arm that is working
+        on a later stage (which folds it further) counts as laid for this one."""
         g = scene.task.garment
-        a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
+        a, b = g.keypoint(move.grasp), g.keypoint(move.onto)
+        held = a in scene.layers(move.arm) and self._stage_of(move.arm) <= stage
         return (
-            scene.held(move.arm) is None
+            not held
             and np.linalg.norm(verts[a, :2] - verts[b, :2]) < scene.task.tolerance - self.config.done_margin
-            and verts[a, 2] < 0.03
+            and verts[a, 2] < LAID_HEIGHT + LAYER * stage
         )
 
     # -- acting --------------------------------------------------------------------------------------------
@@ -147,25 +202,38 @@ class FoldingExpert:
         cfg, t, verts = self.config, scene.t, scene.cloth()
         dt = 1.0 / scene.config.control_hz
         jobs = self._jobs(scene, verts)
-        holding = {a: scene.held(a) for a in ARMS}
-        targets = {}
+        # A pinch on a stack holds every layer, in no particular order: holding the vertex wanted means
+        # holding it among them.
+        holding = {}
+        for a in ARMS:
+            wanted = jobs[a].vertex if a in jobs else -1
+            holding[a] = wanted if wanted in scene.layers(a) else scene.held(a)
+        targets, openings = {}, scene.openings()
         for arm in ARMS:
             st = self.arms[arm]
-            job, vertex, dest, final = jobs.get(arm, ("retreat", -1, np.zeros(3), np.zeros(3)))
-            if job != st.job:
-                st.job, st.phase, st.since = job, "", t
+            job, vertex, dest, final, origin, stage = jobs.get(arm, _RETREAT)
             here = scene.pinch(arm)
-            if holding[arm] is not None and holding[arm] != vertex:
+            # Read from the fingers and the last command, not a clock, so that an expert taking over as the arm
+            # lets go waits as long as the one that let go.
+            letting_go = (st.phase in CARRY_PHASES and holding[arm] is None and openings[arm] < cfg.let_go_opening
+                          and scene.command[GRIPPER_INDEX[arm]] > RELEASE_OPENING)
+            # The same keypoint may be folded again in a later stage: a new stage is a new job.
+            if (job, stage) != (st.job, st.stage) and not letting_go:
+                st.job, st.stage, st.phase, st.since = job, stage, "", t
+            if letting_go:
+                # Fingers that open and move off at once drag the cloth they just laid: open in place first.
+                goal, opening, speed = st.pinch, 1.0, cfg.speed * 0.3
+            elif holding[arm] is not None and holding[arm] != vertex:
                 goal, opening, speed = here + [0, 0, 0.02], 1.0, cfg.speed  # wrong vertex: let go
             elif job == "retreat":
                 goal, opening, speed = self._retreat(arm, st, here), 1.0, cfg.speed
             elif holding[arm] == vertex:
-                partners = [a for a in ARMS if a != arm and jobs.get(a, ("",))[0] == job]
-                lag = max([self.arms[p].angle if holding[p] == jobs[p][1] else np.pi for p in partners],
+                partners = [a for a in ARMS if a != arm and a in jobs and jobs[a].kind == job]
+                lag = max([self.arms[p].angle if holding[p] == jobs[p].vertex else np.pi for p in partners],
                           default=0.0)
-                ready = all(self.arms[p].phase in ("settle", "release") for p in partners)
-                # A fold turns the corner about the fold line; a restore carries it from where it was picked.
-                origin = scene.reference[vertex] if job == "fold" else None
+                ready = all(self.arms[p].phase in ("settle", "lift", "release") for p in partners)
+                # A fold turns the keypoint about the fold line (from its ideal place before the stage); a
+                # restore carries it from where it was picked.
                 # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:
                 # steer the vertex, not the pinch point, onto the destination.
                 offset = here - verts[vertex]
@@ -196,8 +264,12 @@ class FoldingExpert:
                 self._enter(st, "approach", t)
             return here + [0, 0, 0.01], 1.0, cfg.speed
         if st.phase == "approach":
-            if np.linalg.norm(here[:2] - above[:2]) < cfg.reach_tol and abs(here[2] - above[2]) < 2 * cfg.reach_tol:
+            far = np.linalg.norm(here[:2] - above[:2]) >= cfg.reach_tol
+            if not far and abs(here[2] - above[2]) < 2 * cfg.reach_tol:
                 self._enter(st, "descend", t)
+            if far and here[2] < above[2] - 2 * cfg.reach_tol:
+                # Open fingers low over the cloth drag it sideways: rise clear of it first.
+                return np.array([here[0], here[1], above[2]]), 1.0, cfg.speed
             return above, 1.0, cfg.speed
         if st.phase == "descend":
             if np.linalg.norm(here - down) < cfg.reach_tol or t - st.since > 1.5:
@@ -244,31 +316,39 @@ class FoldingExpert:
         already opening over the destination go on letting go.
         """
         cfg = self.config
-        if st.phase not in ("arc", "settle", "release"):
+        if st.phase not in CARRY_PHASES:
             st.origin = here.copy() if origin is None else origin
         origin = st.origin
         mid = (origin + dest) / 2
         radius = max(float(np.linalg.norm(dest[:2] - origin[:2])) / 2, 1e-3)
         u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
         place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
-        if st.phase not in ("arc", "settle", "release"):
+        if st.phase not in CARRY_PHASES:
             at = here if commanded is None else commanded
             along = float(np.dot(at[:2] - mid[:2], u[:2])) / radius
             st.angle = float(np.arccos(np.clip(along, -1.0, 1.0)))
             self._enter(st, "release" if opening > 0.15 and st.angle < RELEASE_ANGLE else "arc", t)
         if st.phase == "arc":
+            # Lifting a keypoint higher than the fold's half-length would pull the rest of the piece along.
+            apex = min(cfg.carry_height, cfg.arc_ratio * radius)
             if st.angle > lag - 0.15:
                 st.angle = max(0.0, st.angle - cfg.carry_speed / radius * dt)
-            point = mid + u * (np.cos(st.angle) * radius * cfg.reach) + [0, 0, np.sin(st.angle) * cfg.carry_height]
+            point = mid + u * (np.cos(st.angle) * radius * cfg.reach) + [0, 0, np.sin(st.angle) * apex]
             point[2] = max(point[2], place[2])
             if st.angle <= 0.0 and np.linalg.norm(here - point) < 2 * cfg.reach_tol:
                 self._enter(st, "settle", t)
             return point, 0.0, cfg.speed
         if st.phase == "settle":
             if ready and (np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0):
-                self._enter(st, "release", t)
+                self._enter(st, "lift", t)
             return place, 0.0, cfg.speed * 0.3
-        return place, 1.0, cfg.speed * 0.3
+        # Fingertips that open while pressed into the laid layers push them off target: rise a little first.
+        above = place + [0, 0, cfg.release_lift]
+        if st.phase == "lift":
+            if here[2] > above[2] - 0.003 or t - st.since > 0.3:
+                self._enter(st, "release", t)
+            return above, 0.0, cfg.speed * 0.3
+        return above, 1.0, cfg.speed * 0.3
 
     def _retreat(self, arm: str, st: _Arm, here: np.ndarray) -> np.ndarray:
         if st.phase != "back":

@@ -1,12 +1,17 @@
 """Success and progress of a fold, computed from cloth vertex positions alone (plain arrays in, values out).
 
 A fold succeeds when, with both grippers released and the whole cloth on the table:
-- every grasped corner lies within `task.tolerance` (xy) of the corner it was laid onto, and low (on it);
-- the corners laid onto lie within `task.drift` of their place in the reference layout;
-- the folded edge kept `task.width_kept` of its reference width (a fold that drags and narrows fails).
-The last two catch folds that "hit the targets" by dragging the far edge along. The reference layout is
-the cloth lying flat where the episode's seed put it (the scene keeps it; with a crumple drop it is the
-flat layout above which the cloth was dropped), so the judgement does not depend on who moved the cloth.
+- every move's grasped keypoint lies within `task.tolerance` (xy) of the keypoint it was laid onto, and low
+  (on it: a layer more of slack for each stage);
+- the last stage's targets lie within `task.drift` of their places in the ideal folded layout, and keep
+  `task.width_kept` of their spacing there (a fold that drags or narrows the piece fails);
+- the piece's top-down area overlaps the ideal folded shape's by at least `task.shape_iou` (intersection
+  over union).
+The ideal layouts start from the flat reference layout (where the episode's seed put the garment; with a
+crumple drop, the flat layout above which it was dropped) and fold it stage by stage: each move mirrors the
+vertices on its grasp side across the perpendicular bisector of its grasp and target keypoints. So the
+judgement does not depend on who moved the cloth. Progress counts stages: each stage adds the mean closeness
+of its pairs, divided by the number of stages.
 """
 
 from __future__ import annotations
@@ -18,12 +23,16 @@ import numpy as np
 from hgdagger.scene.garments import Task
 from hgdagger.scene.mjcf import CLOTH_CENTER, TABLE_HALF, TABLE_Y
 
-LAID_HEIGHT = 0.03  # m; a laid corner is at most this high above the table (two layers plus slack)
+LAID_HEIGHT = 0.03  # m; a keypoint laid in the first stage is at most this high (two layers plus slack)
+LAYER = 0.015  # m; the slack each later stage adds (it lays onto more layers)
+IOU_CELL = 0.004  # m; the raster cell of the top-down shape comparison
 
 
 @dataclass(frozen=True)
 class FoldOutcome:
-    """success: bool; progress in [0, 1]; errors: per move, xy distance (m) of the corner to its target."""
+    """success: bool; progress in [0, 1]; errors: per move, xy distance (m) of the keypoint to its target;
+    drift, width_ratio: of the last stage's targets; shape_iou: against the ideal folded shape, computed only
+    once every other condition holds (else None)."""
 
     success: bool
     progress: float
@@ -31,6 +40,7 @@ class FoldOutcome:
     drift: float
     width_ratio: float
     on_table: bool
+    shape_iou: float | None = None
 
 
 def on_table(verts: np.ndarray) -> bool:
@@ -40,61 +50,98 @@ def on_table(verts: np.ndarray) -> bool:
     return bool(np.all((np.abs(x) <= hx) & (np.abs(y - TABLE_Y) <= hy) & (z > -0.02)))
 
 
-def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: bool) -> FoldOutcome:
-    """Judge the cloth state `verts` (N, 3) against the flat `reference` layout (N, 3)."""
+def staged_layouts(task: Task, flat: np.ndarray, layer: float = 0.01) -> list[np.ndarray]:
+    """The ideal layouts (N, 3) before each stage and after the last: `flat`, then each stage's moves applied."""
     g = task.garment
-    errors, closeness, drift = [], [], 0.0
-    laid = True
-    for move in task.moves:
-        a, b = g.vertex(g.corner(move.grasp)), g.vertex(g.corner(move.onto))
-        err = float(np.linalg.norm(verts[a, :2] - verts[b, :2]))
-        err0 = max(float(np.linalg.norm(reference[a, :2] - reference[b, :2])), 1e-6)
-        errors.append(err)
-        closeness.append(float(np.clip(1.0 - err / err0, 0.0, 1.0)))
-        laid &= bool(verts[a, 2] < LAID_HEIGHT)
-        drift = max(drift, float(np.linalg.norm(verts[b, :2] - reference[b, :2])))
-    targets = sorted({g.vertex(g.corner(m.onto)) for m in task.moves})
+    layouts = [flat]
+    for stage in task.stages:
+        state = layouts[-1].copy()
+        for move in stage:
+            p, q = state[g.keypoint(move.grasp), :2], state[g.keypoint(move.onto), :2]
+            n = (q - p) / max(float(np.linalg.norm(q - p)), 1e-9)
+            side = (state[:, :2] - (p + q) / 2) @ n
+            over = side < 0
+            state[over, :2] -= 2 * side[over, None] * n
+            state[over, 2] += layer
+        layouts.append(state)
+    return layouts
+
+
+def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: bool) -> FoldOutcome:
+    """Judge the cloth state `verts` (N, 3) against the flat `reference` layout (N, 3).
+
+    `drift` and `width_ratio` are those of the stage being folded (the first whose pairs are not all laid; the
+    last once all are), against that stage's ideal layout: what the failure gate watches mid-fold."""
+    g = task.garment
+    layouts = staged_layouts(task, reference)
+    errors, stage_closeness, current = [], [], None
+    for k, stage in enumerate(task.stages):
+        closeness, laid = [], True
+        for move in stage:
+            a, b = g.keypoint(move.grasp), g.keypoint(move.onto)
+            err = float(np.linalg.norm(verts[a, :2] - verts[b, :2]))
+            err0 = max(float(np.linalg.norm(layouts[k][a, :2] - layouts[k][b, :2])), 1e-6)
+            errors.append(err)
+            closeness.append(float(np.clip(1.0 - err / err0, 0.0, 1.0)))
+            laid &= err <= task.tolerance and bool(verts[a, 2] < LAID_HEIGHT + LAYER * k)
+        stage_closeness.append(float(np.mean(closeness)))
+        if not laid and current is None:
+            current = k
+    k = len(task.stages) - 1 if current is None else current
+    targets = sorted({g.keypoint(m.onto) for m in task.stages[k]})
+    drift = max(float(np.linalg.norm(verts[b, :2] - layouts[k][b, :2])) for b in targets)
     width_ratio = 1.0
     if len(targets) >= 2:
         now = np.linalg.norm(verts[targets[0], :2] - verts[targets[-1], :2])
-        before = max(float(np.linalg.norm(reference[targets[0], :2] - reference[targets[-1], :2])), 1e-6)
+        before = max(float(np.linalg.norm(layouts[k][targets[0], :2] - layouts[k][targets[-1], :2])), 1e-6)
         width_ratio = float(now / before)
     table = on_table(verts)
-    success = (
-        not holding
-        and table
-        and laid
-        and max(errors) <= task.tolerance
-        and drift <= task.drift
-        and width_ratio >= task.width_kept
-    )
-    progress = 1.0 if success else min(float(np.mean(closeness)), 0.99)
-    return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table)
+    success = not holding and table and current is None and drift <= task.drift and width_ratio >= task.width_kept
+    iou = None
+    if success:
+        iou = shape_iou(g.triangles(), verts, layouts[-1])
+        success = iou >= task.shape_iou
+    progress = 1.0 if success else min(float(np.mean(stage_closeness)), 0.99)
+    return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table, iou)
 
 
-def flat_grid(task: Task, scale: float = 1.0, yaw: float = 0.0, offset: tuple[float, float] = (0.0, 0.0),
-              height: float = 0.006) -> np.ndarray:
-    """Vertex positions (N, 3) of the garment lying flat: scaled, turned by `yaw` and shifted by `offset`."""
-    g = task.garment
-    nx, ny = g.count
-    xs = (np.arange(nx) / (nx - 1) - 0.5) * g.size[0] * scale
-    ys = (np.arange(ny) / (ny - 1) - 0.5) * g.size[1] * scale
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+def _covered(tris: np.ndarray, verts: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which of `points` (P, 2) lie inside at least one triangle `tris` (F, 3) of `verts` seen from above."""
+    inside = np.zeros(len(points), dtype=bool)
+    a, b, c = (verts[tris[:, k], :2] for k in range(3))
+    for pa, pb, pc in zip(a, b, c, strict=True):
+        d = (pb[0] - pa[0]) * (pc[1] - pa[1]) - (pb[1] - pa[1]) * (pc[0] - pa[0])
+        if abs(d) < 1e-12:
+            continue
+        rel = points - pa
+        u = (rel[:, 0] * (pc[1] - pa[1]) - rel[:, 1] * (pc[0] - pa[0])) / d
+        v = (rel[:, 1] * (pb[0] - pa[0]) - rel[:, 0] * (pb[1] - pa[1])) / d
+        inside |= (u >= 0) & (v >= 0) & (u + v <= 1)
+    return inside
+
+
+def shape_iou(tris: np.ndarray, verts: np.ndarray, ideal: np.ndarray, cell: float = IOU_CELL) -> float:
+    """Intersection over union of the top-down areas of the cloth in two states (same triangles)."""
+    both = np.concatenate([verts[:, :2], ideal[:, :2]])
+    lo, hi = both.min(axis=0), both.max(axis=0)
+    xs, ys = (np.arange(lo[k] + cell / 2, hi[k], cell) for k in range(2))
+    points = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    now, want = _covered(tris, verts, points), _covered(tris, ideal, points)
+    union = int(np.sum(now | want))
+    return float(np.sum(now & want)) / union if union else 0.0
+
+
+def flat_layout(task: Task, scale: float = 1.0, yaw: float = 0.0, offset: tuple[float, float] = (0.0, 0.0),
+                height: float = 0.006) -> np.ndarray:
+    """Vertex positions (N, 3) of the garment lying flat at its place: scaled, turned by `yaw` and shifted by
+    `offset`."""
+    rest, (px, py) = task.garment.layout() * scale, task.garment.place
     c, s = np.cos(yaw), np.sin(yaw)
-    x = c * gx - s * gy + CLOTH_CENTER[0] + offset[0]
-    y = s * gx + c * gy + CLOTH_CENTER[1] + offset[1]
-    return np.stack([x.ravel(), y.ravel(), np.full(x.size, height)], axis=1)
+    x = c * rest[:, 0] - s * rest[:, 1] + CLOTH_CENTER[0] + px + offset[0]
+    y = s * rest[:, 0] + c * rest[:, 1] + CLOTH_CENTER[1] + py + offset[1]
+    return np.stack([x, y, np.full(len(rest), height)], axis=1)
 
 
-def folded_grid(task: Task, flat: np.ndarray, layer: float = 0.01) -> np.ndarray:
-    """The ideal result of the task's moves on a flat grid: each grasped edge row laid onto its target row.
-
-    For a two-move fold in half along y (the towel), mirrors the front half of the grid over the middle.
-    """
-    g = task.garment
-    nx, ny = g.count
-    grid = flat.reshape(nx, ny, 3).copy()
-    for j in range(ny // 2):
-        grid[:, j, :2] = grid[:, ny - 1 - j, :2]
-        grid[:, j, 2] += layer
-    return grid.reshape(-1, 3)
+def folded_layout(task: Task, flat: np.ndarray, layer: float = 0.01) -> np.ndarray:
+    """The ideal result of all the task's stages on the flat layout `flat` (N, 3)."""
+    return staged_layouts(task, flat, layer)[-1]

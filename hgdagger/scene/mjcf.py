@@ -16,6 +16,7 @@ from pathlib import Path
 
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Garment
+from hgdagger.scene.grasp import LAYERS, grasp_name
 from hgdagger.scene.meshes import decimated
 
 ARMS = ("left", "right")
@@ -106,15 +107,20 @@ def _table(world: ET.Element) -> None:
 
 
 def _cloth(world: ET.Element, garment: Garment, scale: float) -> None:
-    nx, ny = garment.count
-    sx, sy = (s * scale for s in garment.size)
-    cx, cy = CLOTH_CENTER
-    flex = ET.SubElement(
-        world, "flexcomp", name="cloth", type="grid", dim="2", count=f"{nx} {ny} 1",
-        spacing=f"{sx / (nx - 1):.5f} {sy / (ny - 1):.5f} 0.01", pos=f"{cx} {cy} {CLOTH_HEIGHT}",
-        radius=f"{CLOTH_RADIUS}", mass=f"{garment.mass * scale * scale:.5f}",
-        rgba=" ".join(f"{c:g}" for c in garment.rgba),
-    )
+    """An uncut lattice is MuJoCo's grid flexcomp; a cut or tapered one is a direct flexcomp with the same
+    vertex numbering and triangulation (Garment.layout, Garment.triangles)."""
+    cx, cy = CLOTH_CENTER[0] + garment.place[0], CLOTH_CENTER[1] + garment.place[1]
+    common = {"name": "cloth", "dim": "2", "pos": f"{cx:g} {cy:g} {CLOTH_HEIGHT}", "radius": f"{CLOTH_RADIUS}",
+              "mass": f"{garment.mass * scale * scale:.5f}", "rgba": " ".join(f"{c:g}" for c in garment.rgba)}
+    if garment.full:
+        nx, ny = garment.count
+        sx, sy = (s * scale for s in garment.size)
+        shape = {"type": "grid", "count": f"{nx} {ny} 1", "spacing": f"{sx / (nx - 1):.5f} {sy / (ny - 1):.5f} 0.01"}
+    else:
+        points = garment.layout() * scale
+        shape = {"type": "direct", "point": " ".join(f"{x:.5f} {y:.5f} 0" for x, y in points),
+                 "element": " ".join(str(v) for v in garment.triangles().ravel())}
+    flex = ET.SubElement(world, "flexcomp", {**common, **shape})
     ET.SubElement(flex, "edge", equality="true", damping="0.002")
     ET.SubElement(flex, "contact", condim="3", friction=f"{garment.friction} 0.005 0.0001", solref="0.01 1",
                   solimp="0.95 0.99 0.0001", selfcollide="none")
@@ -163,10 +169,11 @@ def build_mjcf(config: SceneConfig, garment: Garment | None, scale: float = 1.0)
         _cloth(world, garment, scale)
         eq = ET.SubElement(root, "equality")
         for side in ARMS:
-            # Retargeted at run time to the grasped vertex's body (see grasp.py); inactive until then.
-            ET.SubElement(eq, "connect", name=f"grasp_{side}", body1=f"vx300s_{side}/gripper_link",
-                          body2="cloth_0", anchor=" ".join(map(str, PINCH_OFFSET)), active="false",
-                          solref="0.01 1")
+            for layer in range(LAYERS):
+                # Retargeted at run time to a grasped vertex's body (see grasp.py); inactive until then.
+                ET.SubElement(eq, "connect", name=grasp_name(side, layer), body1=f"vx300s_{side}/gripper_link",
+                              body2="cloth_0", anchor=" ".join(map(str, PINCH_OFFSET)), active="false",
+                              solref="0.01 1")
     contact = ET.SubElement(root, "contact")
     for side in ARMS:
         ET.SubElement(contact, "exclude", body1=f"vx300s_{side}", body2=f"vx300s_{side}/shoulder_link")

@@ -16,7 +16,7 @@ from hgdagger.errors import UsageError
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Task
 from hgdagger.scene.grasp import GraspAssist
-from hgdagger.scene.metrics import FoldOutcome, flat_grid, fold_outcome
+from hgdagger.scene.metrics import FoldOutcome, flat_layout, fold_outcome
 from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
 from hgdagger.scene.observation import HOME, STATE_DIM, Observation, finger_to_opening, opening_to_finger
 from hgdagger.scene.render import Cameras
@@ -98,7 +98,7 @@ class FoldingScene:
         c.grasp.reset(d)
         offset = tuple(rng.uniform(-cfg.position_jitter, cfg.position_jitter, size=2))
         yaw = float(rng.uniform(-cfg.yaw_jitter, cfg.yaw_jitter))
-        verts = flat_grid(self.task, self.scales[k], yaw, offset)
+        verts = flat_layout(self.task, self.scales[k], yaw, offset)
         self.reference = verts
         if cfg.crumple:
             verts = self._crumpled(verts, rng)
@@ -216,8 +216,12 @@ class FoldingScene:
         return self._require().data.flexvert_xpos.copy()
 
     def held(self, arm: str) -> int | None:
-        """The cloth vertex `arm` holds, or None."""
+        """The cloth vertex `arm` caught, or None."""
         return self._require().grasp.held(arm)
+
+    def layers(self, arm: str) -> tuple[int, ...]:
+        """Every cloth vertex `arm` holds: the caught one, then the layers stacked with it."""
+        return self._require().grasp.layers(arm)
 
     def cloth_faces(self) -> np.ndarray:
         """(F, 3) vertex indices of the cloth's triangles."""

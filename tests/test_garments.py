@@ -1,0 +1,104 @@
+"""Garments as data: cut and tapered lattices compiled by MuJoCo, named keypoints, stacked-layer grasps."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from hgdagger.errors import UsageError
+from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
+from hgdagger.scene import FoldingScene, SceneConfig, get_task
+from hgdagger.scene.garments import GARMENTS, TOWEL, Garment
+from hgdagger.scene.metrics import flat_layout, fold_outcome, folded_layout, staged_layouts
+from hgdagger.scene.mjcf import build_mjcf
+
+
+def _flex(garment, scale=1.0):
+    model = mujoco.MjModel.from_xml_string(build_mjcf(SceneConfig(), garment, scale))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    start = model.flex_elemdataadr[0]
+    faces = model.flex_elem[start: start + 3 * model.flex_elemnum[0]].reshape(-1, 3)
+    return data.flexvert_xpos.copy(), faces
+
+
+def test_the_towel_numbering_and_triangles_are_the_grid_flexcomps():
+    """An uncut lattice compiles as MuJoCo's grid; the lattice's own numbering and split must match it, since
+    every cut garment is built from them."""
+    verts, faces = _flex(TOWEL)
+    assert np.array_equal(faces, TOWEL.triangles())
+    assert np.allclose(verts[:, :2] - verts[:, :2].mean(axis=0), TOWEL.layout(), atol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["shirt", "pants", "skirt"])
+def test_a_cut_garment_compiles_with_its_own_outline(name):
+    garment = GARMENTS[name]
+    verts, faces = _flex(garment, scale=1.1)
+    nx, ny = garment.count
+    assert len(verts) == len(garment.lattice) and np.array_equal(faces, garment.triangles())
+    assert len(faces) < 2 * (nx - 1) * (ny - 1) or garment.taper < 1  # cells cut away, or a tapered outline
+    rest = garment.layout() * 1.1
+    assert np.allclose(verts[:, :2] - verts[:, :2].mean(axis=0), rest - rest.mean(axis=0), atol=1e-4)
+
+
+def test_the_shirts_sleeves_and_the_pants_legs_are_where_the_keypoints_say():
+    shirt = GARMENTS["shirt"].layout()
+    s = GARMENTS["shirt"]
+    # Sleeves stick out beyond the hem's width, above the hem.
+    assert shirt[s.keypoint("left_sleeve"), 0] < shirt[s.keypoint("left_hem"), 0] - 0.05
+    assert shirt[s.keypoint("left_sleeve"), 1] > shirt[s.keypoint("left_hem"), 1] + 0.1
+    with pytest.raises(UsageError, match="cut away"):
+        s.vertex((0, 0))  # under the left sleeve there is no cloth
+    p = GARMENTS["pants"]
+    gap = np.linalg.norm(p.layout()[p.keypoint("front_inner_hem")] - p.layout()[p.keypoint("back_inner_hem")])
+    assert gap == pytest.approx(0.035, abs=1e-3)  # the legs are apart by one cut cell
+    skirt = GARMENTS["skirt"].layout()
+    k = GARMENTS["skirt"].keypoint
+    waist = skirt[k("back_waist"), 1] - skirt[k("front_waist"), 1]
+    hem = skirt[k("back_hem"), 1] - skirt[k("front_hem"), 1]
+    assert waist == pytest.approx(5 / 7 * hem)
+
+
+def test_bad_garments_and_keypoints_are_refused_with_the_names():
+    with pytest.raises(UsageError, match="not on the cloth"):
+        Garment(name="bad", size=(0.2, 0.2), count=(5, 5), cut=((0, 0, 2, 2),), points=(("corner", (0, 0)),))
+    with pytest.raises(UsageError, match="sleeve"):
+        GARMENTS["shirt"].keypoint("sleeve")
+
+
+def test_a_multi_stage_fold_counts_its_stages_and_needs_the_ideal_shape():
+    task = get_task("shirt")
+    flat = flat_layout(task, yaw=0.1, offset=(0.01, 0.0))
+    after_sleeves, done = staged_layouts(task, flat)[1], folded_layout(task, flat)
+    assert fold_outcome(task, done, flat, holding=False).success
+    half = fold_outcome(task, after_sleeves, flat, holding=False)
+    assert not half.success and half.progress == pytest.approx(0.5, abs=0.01)
+    # Every keypoint on target, but the hem's middle left hanging out: the top-down shape gives it away.
+    torn = done.copy()
+    g = task.garment
+    middle = [g.vertex((i, j)) for i in range(3, 8) for j in range(0, 3)]
+    torn[middle, 1] -= 0.12
+    out = fold_outcome(task, torn, flat, holding=False)
+    assert max(out.errors) < 1e-9 and out.shape_iou < task.shape_iou and not out.success
+
+
+def test_a_pinch_on_a_folded_stack_holds_every_layer():
+    scene = FoldingScene(SceneConfig(task="pants", cameras=()))
+    scene.reset(0)
+    task, c = scene.task, scene._require()
+    folded = staged_layouts(task, scene.reference)[1]  # the front leg laid on the back one
+    scene.data.qpos[c.vert_qadr[:, None] + np.arange(3)] = folded - c.vert_body_pos
+    for _ in range(25):  # let the top layer settle
+        scene.step(scene.command)
+    ik = BimanualIK()
+    ik.set_joints(scene.qpos())
+    g = task.garment
+    corner = scene.cloth()[g.keypoint("front_hem")]
+    for pos, opening, ticks in ((corner + [0, 0, 0.06], 1.0, 60), (corner + [0, 0, 0.01], 1.0, 40),
+                                (corner + [0, 0, 0.01], 0.0, 25), (corner + [0, 0, 0.08], 0.0, 40)):
+        for _ in range(ticks):
+            scene.step(ik.solve({"right": PinchTarget(pos, top_down("right", pos), opening)}))
+    # Both layers lie at the table (the cloth does not collide with itself), so either may be the one caught.
+    assert set(scene.layers("right")[:2]) == {g.keypoint("front_hem"), g.keypoint("back_hem")}
+    lifted = scene.cloth()
+    assert lifted[g.keypoint("front_hem"), 2] > 0.04 and lifted[g.keypoint("back_hem"), 2] > 0.04
+    scene.close()
