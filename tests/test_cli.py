@@ -76,7 +76,8 @@ def test_bench_sim_measures_a_garment_beside_the_towel():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["task"] == "shirt" and out["ticks"] == 50
-    assert out["physics_views_rtf_over_towel"] == pytest.approx(out["physics_views_rtf"] / out["towel_physics_views_rtf"])
+    ratio = out["physics_views_rtf"] / out["towel_physics_views_rtf"]
+    assert out["physics_views_rtf_over_towel"] == pytest.approx(ratio)
 
 
 def test_bench_chain_projects_both_lanes_chains_from_their_measured_unit_costs():
