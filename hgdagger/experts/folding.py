@@ -215,8 +215,10 @@ class FoldingExpert:
             here = scene.pinch(arm)
             # Read from the fingers and the last command, not a clock, so that an expert taking over as the arm
             # lets go waits as long as the one that let go.
+            # (Fingers the cloth holds from opening fully give up waiting after `release_time` twice over.)
             letting_go = (st.phase in CARRY_PHASES and holding[arm] is None and openings[arm] < cfg.let_go_opening
-                          and scene.command[GRIPPER_INDEX[arm]] > RELEASE_OPENING)
+                          and scene.command[GRIPPER_INDEX[arm]] > RELEASE_OPENING
+                          and t - st.since < 2 * cfg.release_time)
             # The same keypoint may be folded again in a later stage: a new stage is a new job.
             if (job, stage) != (st.job, st.stage) and not letting_go:
                 st.job, st.stage, st.phase, st.since = job, stage, "", t
@@ -238,7 +240,8 @@ class FoldingExpert:
                 # steer the vertex, not the pinch point, onto the destination.
                 offset = here - verts[vertex]
                 goal, opening, speed = self._carry(st, verts[vertex], origin, dest, final, lag, ready, t, dt,
-                                                   commanded=st.pinch - offset, opening=st.opening)
+                                                   commanded=st.pinch - offset, opening=st.opening,
+                                                   above=LAYER * max(stage, 0))
                 goal = goal + offset
             else:
                 goal, opening, speed = self._grasp(st, here, verts[vertex], t)
@@ -302,7 +305,7 @@ class FoldingExpert:
 
     def _carry(self, st: _Arm, here: np.ndarray, origin: np.ndarray | None, dest: np.ndarray, final: np.ndarray,
                lag: float, ready: bool, t: float, dt: float, commanded: np.ndarray | None = None,
-               opening: float = 0.0) -> tuple[np.ndarray, float, float]:
+               opening: float = 0.0, above: float = 0.0) -> tuple[np.ndarray, float, float]:
         """Carry a held corner from `origin` round the fold line over `dest`, and lay it on `final`.
 
         The corner travels a half-ellipse about the midpoint of origin and dest: lifting it straight to a
@@ -322,7 +325,8 @@ class FoldingExpert:
         mid = (origin + dest) / 2
         radius = max(float(np.linalg.norm(dest[:2] - origin[:2])) / 2, 1e-3)
         u = np.array([*(dest[:2] - origin[:2]) / (2 * radius), 0.0])
-        place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height])
+        # A later stage lays its layers `above` higher: pressed onto the earlier stage's pairs, they push them apart.
+        place = np.array([final[0], final[1], max(final[2] - CLOTH_HEIGHT, 0.0) + cfg.place_height + above])
         if st.phase not in CARRY_PHASES:
             at = here if commanded is None else commanded
             along = float(np.dot(at[:2] - mid[:2], u[:2])) / radius

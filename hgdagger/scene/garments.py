@@ -154,7 +154,7 @@ TOWEL = Garment(name="towel", size=(0.30, 0.26), count=(8, 8))
 SHIRT = Garment(
     name="shirt", size=(0.35, 0.245), count=(11, 8), cut=((0, 0, 2, 4), (8, 0, 10, 4)), rgba=(0.25, 0.45, 0.8, 1),
     points=(("left_hem", (2, 0)), ("right_hem", (8, 0)), ("left_shoulder", (2, 7)), ("right_shoulder", (8, 7)),
-            ("left_sleeve", (0, 5)), ("right_sleeve", (10, 5)), ("left_chest", (4, 5)), ("right_chest", (6, 5)),
+            ("left_sleeve", (0, 6)), ("right_sleeve", (10, 6)), ("left_chest", (4, 6)), ("right_chest", (6, 6)),
             ("centre", (5, 3))),
 )
 # Pants lying on their side, waist at the left (i = 0), legs towards the right arm; the front leg is j < 4.
