@@ -102,3 +102,27 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
     lifted = scene.cloth()
     assert lifted[g.keypoint("front_hem"), 2] > 0.04 and lifted[g.keypoint("back_hem"), 2] > 0.04
     scene.close()
+
+
+@pytest.mark.parametrize("name", ["shirt", "pants"])
+def test_the_expert_folds_a_garment_stage_by_stage(name):
+    """Seed 5000 of each: the first stage is laid before the second begins, and the fold ends judged a
+    success with the ideal shape."""
+    from hgdagger.experts import FoldingExpert
+
+    scene = FoldingScene(SceneConfig(task=name, cameras=()))
+    scene.reset(5000)
+    expert = FoldingExpert(scene_config=scene.config)
+    expert.reset(scene)
+    first = len(scene.task.stages[0])
+    stages_seen = []
+    while True:
+        info = scene.step(expert.action(scene))
+        stages_seen.append(max(expert.arms[a].stage for a in expert.arms))
+        if stages_seen[-1] == 1 and stages_seen.count(1) == 1:  # the second stage just began
+            assert max(info.outcome.errors[:first]) <= scene.task.tolerance
+        if info.done:
+            break
+    assert info.outcome.success and info.outcome.shape_iou >= scene.task.shape_iou
+    assert 1 in stages_seen
+    scene.close()
