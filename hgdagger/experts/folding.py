@@ -1,17 +1,19 @@
 """A closed-loop scripted folding expert on privileged state (cloth vertices, grasp state).
 
-It keeps no plan that the state could contradict: every tick it reads which vertex each gripper holds and
-where the corners lie, decides what each arm must do now, and moves a commanded pinch point towards that
+It keeps no plan that the state could contradict: every tick it reads which vertices each gripper holds and
+where the keypoints lie, decides what each arm must do now, and moves a commanded pinch point towards that
 goal at a bounded speed, solved into joint targets by IK. So it can take control at any moment of an
-episode (after a policy, an operator or random actions) and still finish:
+episode (after a policy, an operator or random actions) and still finish. It works on one stage at a time
+(the one an arm is carrying a keypoint for, or else the first with a pair not laid), measured against that
+stage's ideal layout (`staged_layouts`):
 
-1. restore: a corner the fold lays onto (an anchor) that lies more than `restore_at` from its place in the
-   reference layout is picked up and put back there first (re-spreading a dragged or bunched cloth);
-2. fold: each arm grasps its corner, both lift together once both hold, carry over the target corner
-   (re-aimed every tick), lower, release and retreat. A missed grasp re-opens and tries again; a gripper
-   holding the wrong vertex drops it; a corner released off target is grasped again.
+1. restore: a keypoint the stage lays onto (an anchor) that lies too far from its ideal place is picked up
+   and put back there first (re-spreading a dragged or bunched cloth);
+2. fold: each arm grasps its keypoint, both lift together once both hold, carry over the target (re-aimed
+   every tick), lower, rise a little, release and retreat. A missed grasp re-opens and tries again; a
+   gripper holding the wrong vertex drops it; a keypoint released off target is grasped again.
 
-It takes control where the state shows which phase an arm is in (going down over its corner, closing on
+It takes control where the state shows which phase an arm is in (going down over its keypoint, closing on
 it, carrying it, letting go), so that an expert started mid-episode commands what the one that ran from the
 start does: the operator's labels at a takeover must agree with the demonstrations in the same states.
 """
