@@ -108,7 +108,8 @@ class OperatorApp:
 
     def _connect(self, client: viser.ClientHandle) -> None:
         controls = ClientControls(client, self.commands, self.where, self.session.instruction,
-                                  close_round=lambda s: self.close_round_and_train())
+                                  close_round=lambda s: self.close_round_and_train(),
+                                  task=self.session.scene.task.name)
         self.controls[client.client_id] = controls
         self._set_role(client.client_id, self.roles.connect(client.client_id))
 

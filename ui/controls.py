@@ -65,7 +65,7 @@ def live_panel(status: SessionStatus, where: str) -> str:
 
 class ClientControls:
     def __init__(self, client: viser.ClientHandle, commands: queue.SimpleQueue, where: str, instruction: str,
-                 close_round: Command) -> None:
+                 close_round: Command, task: str = "towel") -> None:
         self.client, self.commands, self.where = client, commands, where
         self.operator = False
         self.gizmos: dict[str, viser.TransformControlsHandle] = {}
@@ -99,7 +99,9 @@ class ClientControls:
                 self.hotkeys[name] = gui.add_command(name, hotkey=HOTKEYS[name])
                 self.hotkeys[name].on_trigger(self._queue_from(actions[name]))
         with gui.add_folder("Task", order=3):
-            self.task = gui.add_dropdown("Task", tuple(TASKS), initial_value=next(iter(TASKS)))
+            # The session's scene is built for one task: it is chosen when the server starts.
+            self.task = gui.add_dropdown("Task", tuple(TASKS), initial_value=task, disabled=True,
+                                         hint="Chosen at start: hgdagger serve --task NAME")
             self.instruction = gui.add_text("Instruction", initial_value=instruction,
                                             hint="Applies from the next episode")
             self.instruction.on_update(self._queue_from(lambda s: s.set_instruction(self.instruction.value)))
