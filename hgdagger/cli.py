@@ -511,6 +511,9 @@ def experiment(
                                         "and collection; the same held-out seeds), each with its BC baseline.")] = 1,
     calibration_episodes: Annotated[int, typer.Option(min=1, help="Round-0 rollouts that calibrate the "
                                                       "discrepancy gate's threshold.")] = 10,
+    gate_quantile: Annotated[float, typer.Option(help="The discrepancy gate's threshold: this quantile of the "
+                                                 "round-0 policy's discrepancy on its own folds (higher: "
+                                                 "later takeovers).")] = 0.95,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
                                               "run side by side; `hgdagger report` joins them).")] = None,
     round0_from: Annotated[str | None, typer.Option(help="Start from another experiment's round 0 (its "
@@ -527,7 +530,7 @@ def experiment(
                            batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
-                           calibration_episodes=calibration_episodes,
+                           calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
                            round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds

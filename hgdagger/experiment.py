@@ -69,6 +69,7 @@ class ExperimentConfig:
     preset: str = "tiny"  # the policy; 'state' is the low-dimensional lane, run without rendering any camera
     gate: str = "failure"  # the simulated operator's gate (collect.simulated_operator)
     calibration_episodes: int = 10  # the discrepancy gate's round-0 rollouts that set its threshold
+    gate_quantile: float = 0.95  # the threshold is this quantile of round 0's discrepancy on its own folds
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
     round0_from: Path | None = None  # start from this experiment's round 0 (demonstrations, checkpoint, evaluation)
 
@@ -78,6 +79,8 @@ class ExperimentConfig:
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
+        if not 0 < self.gate_quantile < 1:
+            raise UsageError(f"--gate-quantile {self.gate_quantile:g} is outside (0, 1); give e.g. 0.95 or 0.99.")
         if self.intervention_weight <= 0 or self.failed_weight < 0 or min(self.seed, self.eval_seed) < 0:
             raise UsageError("experiment: the intervention weight must be positive, the failed weight and seeds "
                              "non-negative.")
@@ -270,14 +273,16 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     from hgdagger.policy_controller import PolicyController
 
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
-    if not kept.exists():
+    gate = DiscrepancyConfig(quantile=cfg.gate_quantile)
+    # A calibration copied with another experiment's round 0 is kept only if it used the same quantile.
+    if not kept.exists() or read_json(kept, "gate calibration").get("quantile") != gate.quantile:
         say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
-            "demonstrations' seeds")
+            f"demonstrations' seeds (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):
             found = calibrate_threshold(PolicyController(round_checkpoint(cfg.dataset, 0)), scene,
-                                        cfg.calibration_episodes, cfg.demo_seed())
+                                        cfg.calibration_episodes, cfg.demo_seed(), gate)
         write_json(kept, found)
-    return DiscrepancyConfig(threshold=read_json(kept, "gate calibration")["threshold"])
+    return replace(gate, threshold=read_json(kept, "gate calibration")["threshold"])
 
 
 def scene_for(cfg: ExperimentConfig) -> SceneConfig:
