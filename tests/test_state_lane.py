@@ -109,6 +109,26 @@ def test_the_failure_gate_starts_from_the_same_round_0_and_a_chain_of_its_own_is
     assert not (cwd / "new").exists()
 
 
+def test_a_looser_gate_quantile_recalibrates_a_copied_round_0(chains):
+    """The same round 0 with `--gate-quantile 0.99`: the copied calibration (0.95) is not reused; the new
+    threshold is the higher quantile of the same rollouts' discrepancy."""
+    cwd, _ = chains
+    args = list(EXPERIMENT)
+    args[args.index("--rounds") + 1] = "1"
+    del args[args.index("--chains"):args.index("--chains") + 2]
+    r = hgdagger(*args, "--chain", "0", "--dataset", "./loose", "--round0-from", "./exp", "--gate-quantile", "0.99",
+                 cwd=cwd)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "(quantile 0.99)" in r.stdout + r.stderr
+    kept = (cwd / "checkpoints" / d / "round_000" / "gate.json" for d in ("exp-chain0", "loose-chain0"))
+    tight, loose = (json.loads(path.read_text()) for path in kept)
+    assert (tight["quantile"], loose["quantile"]) == (0.95, 0.99)
+    assert loose["threshold"] >= tight["threshold"] and loose["episodes"] == tight["episodes"]
+    r = hgdagger(*args, "--dataset", "./bad", "--gate-quantile", "1.5", cwd=cwd)
+    assert r.returncode == 2 and "--gate-quantile 1.5 is outside (0, 1)" in r.stderr.strip().splitlines()[-1]
+    assert not (cwd / "bad").exists()
+
+
 def test_the_image_lane_refuses_a_camera_less_dataset_and_the_state_lane_an_old_one(chains, tmp_path):
     cwd, _ = chains
     r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "x"),
