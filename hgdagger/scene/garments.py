@@ -159,7 +159,7 @@ SHIRT = Garment(
 )
 # Pants lying on their side, waist at the left (i = 0), legs towards the right arm; the front leg is j < 4.
 PANTS = Garment(
-    name="pants", size=(0.315, 0.245), count=(10, 8), cut=((4, 3, 9, 4),), rgba=(0.3, 0.3, 0.4, 1), place=(0.05, 0.0),
+    name="pants", size=(0.315, 0.245), count=(10, 8), cut=((4, 3, 9, 4),), rgba=(0.3, 0.3, 0.4, 1), place=(0.07, 0.0),
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (9, 0)), ("back_hem", (9, 7)),
             ("front_inner_hem", (9, 3)), ("back_inner_hem", (9, 4)), ("crotch", (4, 4)), ("front_hip", (4, 0)),
             ("back_hip", (4, 7))),
@@ -167,7 +167,7 @@ PANTS = Garment(
 # A skirt lying on its side, the narrow waist at the left (i = 0), the hem towards the right arm. Its waist is
 # 5/7 of the hem's width, so that a waist corner folded over lands on a lattice vertex of the hem, (8, 1).
 SKIRT = Garment(
-    name="skirt", size=(0.28, 0.30), count=(9, 8), taper=5 / 7, rgba=(0.55, 0.3, 0.6, 1), place=(-0.05, 0.0),
+    name="skirt", size=(0.28, 0.30), count=(9, 8), taper=5 / 7, rgba=(0.55, 0.3, 0.6, 1), place=(-0.07, 0.0),
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (8, 0)), ("back_hem", (8, 7)),
             ("front_hem_inner", (8, 1)), ("waist_mid", (0, 4)), ("back_mid", (4, 7)), ("hem_mid", (8, 4)),
             ("centre", (4, 4))),
