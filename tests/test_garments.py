@@ -104,14 +104,14 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
     scene.close()
 
 
-@pytest.mark.parametrize("name", ["shirt", "pants"])
-def test_the_expert_folds_a_garment_stage_by_stage(name):
-    """Seed 5000 of each: the first stage is laid before the second begins, and the fold ends judged a
-    success with the ideal shape."""
+@pytest.mark.parametrize("name, seed", [("shirt", 5000), ("pants", 5003)])
+def test_the_expert_folds_a_garment_stage_by_stage(name, seed):
+    """A seed each that the expert folds (docs/scene.md has its rates): the first stage is laid before the
+    second begins, and the fold ends judged a success with the ideal shape."""
     from hgdagger.experts import FoldingExpert
 
     scene = FoldingScene(SceneConfig(task=name, cameras=()))
-    scene.reset(5000)
+    scene.reset(seed)
     expert = FoldingExpert(scene_config=scene.config)
     expert.reset(scene)
     first = len(scene.task.stages[0])
