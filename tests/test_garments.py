@@ -85,7 +85,7 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
     scene = FoldingScene(SceneConfig(task="pants", cameras=()))
     scene.reset(0)
     task, c = scene.task, scene._require()
-    folded = staged_layouts(task, scene.reference)[1]  # the front leg laid on the back one
+    folded = scene.layouts[1]  # the front leg laid on the back one
     scene.data.qpos[c.vert_qadr[:, None] + np.arange(3)] = folded - c.vert_body_pos
     for _ in range(25):  # let the top layer settle
         scene.step(scene.command)

@@ -5,7 +5,7 @@ where the keypoints lie, decides what each arm must do now, and moves a commande
 goal at a bounded speed, solved into joint targets by IK. So it can take control at any moment of an
 episode (after a policy, an operator or random actions) and still finish. It works on one stage at a time
 (the one an arm is carrying a keypoint for, or else the first with a pair not laid), measured against that
-stage's ideal layout (`staged_layouts`):
+stage's ideal layout (`scene.layouts`):
 
 1. restore: a keypoint the stage lays onto (an anchor) that lies too far from its ideal place is picked up
    and put back there first (re-spreading a dragged or bunched cloth);
@@ -30,7 +30,7 @@ from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Move
 from hgdagger.scene.grasp import RELEASE_OPENING
-from hgdagger.scene.metrics import LAID_HEIGHT, LAYER, FoldOutcome, staged_layouts
+from hgdagger.scene.metrics import LAYER, FoldOutcome, laid_height
 from hgdagger.scene.mjcf import ARMS, CLOTH_HEIGHT
 from hgdagger.scene.observation import GRIPPER_INDEX
 from hgdagger.scene.sim import FoldingScene
@@ -114,8 +114,8 @@ class FoldingExpert:
         for a, st in self.arms.items():
             # Fingers commanded open and still opening, holding nothing, are letting go: wait in place as the
             # expert that let go would.
-            opening = scene.command[GRIPPER_INDEX[a]] > RELEASE_OPENING and st.opening < self.config.let_go_opening
-            if opening and not scene.layers(a):
+            letting_go = scene.command[GRIPPER_INDEX[a]] > RELEASE_OPENING and st.opening < self.config.let_go_opening
+            if letting_go and not scene.layers(a):
                 st.phase = "release"
 
     # -- deciding ------------------------------------------------------------------------------------------
@@ -123,7 +123,7 @@ class FoldingExpert:
         """Per arm, from the state alone, the job of the stage being folded: the last stage already under way,
         or else the first one with work left."""
         task, g, cfg = scene.task, scene.task.garment, self.config
-        layouts = staged_layouts(task, scene.reference)
+        layouts = scene.layouts
         # A stage is under way while one of its keypoints is held by an arm working on it: its carry may move
         # an earlier stage's pairs (they travel with it), which must not send the arms back to that stage. (A
         # later stage may grasp a keypoint an earlier one carried, so what is held alone does not tell which
@@ -174,7 +174,7 @@ class FoldingExpert:
         limit under a fold already under way, or every keypoint is laid on targets narrowed past `width_kept`."""
         task, verts = scene.task, scene.cloth()
         g = task.garment
-        layouts = staged_layouts(task, scene.reference)
+        layouts = scene.layouts
         for k, stage in enumerate(task.stages):
             for move in stage:
                 b = g.keypoint(move.onto)
@@ -193,7 +193,7 @@ class FoldingExpert:
         return (
             not held
             and np.linalg.norm(verts[a, :2] - verts[b, :2]) < scene.task.tolerance - self.config.done_margin
-            and verts[a, 2] < LAID_HEIGHT + LAYER * stage
+            and verts[a, 2] < laid_height(stage)
         )
 
     # -- acting --------------------------------------------------------------------------------------------
@@ -235,7 +235,7 @@ class FoldingExpert:
                 partners = [a for a in ARMS if a != arm and a in jobs and jobs[a].kind == job]
                 lag = max([self.arms[p].angle if holding[p] == jobs[p].vertex else np.pi for p in partners],
                           default=0.0)
-                ready = all(self.arms[p].phase in ("settle", "lift", "release") for p in partners)
+                ready = all(self.arms[p].phase in CARRY_PHASES[1:] for p in partners)
                 # A fold turns the keypoint about the fold line (from its ideal place before the stage); a
                 # restore carries it from where it was picked.
                 # The held vertex hangs where it was caught, up to BIND_RADIUS off the pinch point:

@@ -42,6 +42,7 @@ class Garment:
     cells: tuple[tuple[int, int], ...] = field(init=False, repr=False, compare=False)
     lattice: tuple[tuple[int, int], ...] = field(init=False, repr=False, compare=False)  # kept vertices, numbered
     _ids: dict[tuple[int, int], int] = field(init=False, repr=False, compare=False)
+    _keypoint_ids: dict[str, int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         nx, ny = self.count
@@ -59,6 +60,7 @@ class Garment:
         for name, ij in self.keypoints().items():
             if tuple(ij) not in self._ids:
                 raise UsageError(f"garment {self.name!r}: keypoint {name!r} at {ij} is not on the cloth.")
+        object.__setattr__(self, "_keypoint_ids", {n: self._ids[tuple(ij)] for n, ij in self.keypoints().items()})
 
     @property
     def full(self) -> bool:
@@ -79,10 +81,9 @@ class Garment:
 
     def keypoint(self, name: str) -> int:
         """Vertex id of the named keypoint."""
-        points = self.keypoints()
-        if name not in points:
-            raise unknown_name(f"keypoint of the {self.name}", name, points)
-        return self.vertex(points[name])
+        if name not in self._keypoint_ids:
+            raise unknown_name(f"keypoint of the {self.name}", name, self._keypoint_ids)
+        return self._keypoint_ids[name]
 
     def vertex(self, ij: tuple[int, int]) -> int:
         """Vertex id of lattice index (i, j)."""

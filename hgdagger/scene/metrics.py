@@ -31,8 +31,8 @@ IOU_CELL = 0.004  # m; the raster cell of the top-down shape comparison
 @dataclass(frozen=True)
 class FoldOutcome:
     """success: bool; progress in [0, 1]; errors: per move, xy distance (m) of the keypoint to its target;
-    drift, width_ratio: of the last stage's targets; shape_iou: against the ideal folded shape, computed only
-    once every other condition holds (else None)."""
+    drift, width_ratio: of the targets of the stage being folded (the last once all are laid); shape_iou:
+    against the ideal folded shape, computed only once every other condition holds (else None)."""
 
     success: bool
     progress: float
@@ -48,6 +48,11 @@ def on_table(verts: np.ndarray) -> bool:
     hx, hy = TABLE_HALF
     x, y, z = verts[:, 0], verts[:, 1], verts[:, 2]
     return bool(np.all((np.abs(x) <= hx) & (np.abs(y - TABLE_Y) <= hy) & (z > -0.02)))
+
+
+def laid_height(stage: int) -> float:
+    """How high (m) a keypoint laid in `stage` (0: the first) may lie: a layer more of slack for each stage."""
+    return LAID_HEIGHT + LAYER * stage
 
 
 def staged_layouts(task: Task, flat: np.ndarray, layer: float = 0.01) -> list[np.ndarray]:
@@ -67,13 +72,15 @@ def staged_layouts(task: Task, flat: np.ndarray, layer: float = 0.01) -> list[np
     return layouts
 
 
-def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: bool) -> FoldOutcome:
-    """Judge the cloth state `verts` (N, 3) against the flat `reference` layout (N, 3).
+def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: bool,
+                 layouts: list[np.ndarray] | None = None) -> FoldOutcome:
+    """Judge the cloth state `verts` (N, 3) against the flat `reference` layout (N, 3); `layouts` are its
+    `staged_layouts` where the caller keeps them (the scene computes them once an episode).
 
     `drift` and `width_ratio` are those of the stage being folded (the first whose pairs are not all laid; the
     last once all are), against that stage's ideal layout: what the failure gate watches mid-fold."""
     g = task.garment
-    layouts = staged_layouts(task, reference)
+    layouts = staged_layouts(task, reference) if layouts is None else layouts
     errors, stage_closeness, current = [], [], None
     for k, stage in enumerate(task.stages):
         closeness, laid = [], True
@@ -83,7 +90,7 @@ def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: 
             err0 = max(float(np.linalg.norm(layouts[k][a, :2] - layouts[k][b, :2])), 1e-6)
             errors.append(err)
             closeness.append(float(np.clip(1.0 - err / err0, 0.0, 1.0)))
-            laid &= err <= task.tolerance and bool(verts[a, 2] < LAID_HEIGHT + LAYER * k)
+            laid &= err <= task.tolerance and bool(verts[a, 2] < laid_height(k))
         stage_closeness.append(float(np.mean(closeness)))
         if not laid and current is None:
             current = k

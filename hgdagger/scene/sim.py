@@ -16,7 +16,7 @@ from hgdagger.errors import UsageError
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Task
 from hgdagger.scene.grasp import GraspAssist
-from hgdagger.scene.metrics import FoldOutcome, flat_layout, fold_outcome
+from hgdagger.scene.metrics import FoldOutcome, flat_layout, fold_outcome, staged_layouts
 from hgdagger.scene.mjcf import ARM_JOINTS, ARMS, build_mjcf
 from hgdagger.scene.observation import HOME, STATE_DIM, Observation, finger_to_opening, opening_to_finger
 from hgdagger.scene.render import Cameras
@@ -77,6 +77,7 @@ class FoldingScene:
         self._c: _Compiled | None = None
         self.seed: int | None = None
         self.reference = np.zeros((0, 3))
+        self.layouts: list[np.ndarray] = []  # the reference folded stage by stage (metrics.staged_layouts)
         self.command = HOME.copy()
         self.t = 0.0
         self.steps = 0
@@ -100,6 +101,7 @@ class FoldingScene:
         yaw = float(rng.uniform(-cfg.yaw_jitter, cfg.yaw_jitter))
         verts = flat_layout(self.task, self.scales[k], yaw, offset)
         self.reference = verts
+        self.layouts = staged_layouts(self.task, verts)
         if cfg.crumple:
             verts = self._crumpled(verts, rng)
         d.qpos[c.vert_qadr[:, None] + np.arange(3)] = verts - c.vert_body_pos
@@ -238,12 +240,12 @@ class FoldingScene:
         holding = any(self.held(a) is not None for a in ARMS)
         if self.blown_up:
             return FoldOutcome(False, 0.0, (), 0.0, 0.0, False)
-        return fold_outcome(self.task, self.cloth(), self.reference, holding)
+        return fold_outcome(self.task, self.cloth(), self.reference, holding, self.layouts)
 
     def keypoints(self) -> np.ndarray:
         """(K, 3) positions (m) of the garment's named keypoints (Garment.keypoints), privileged state."""
         g = self.task.garment
-        return self.cloth()[[g.vertex(ij) for ij in g.keypoints().values()]]
+        return self.cloth()[[g.keypoint(name) for name in g.keypoints()]]
 
     def observe(self) -> Observation:
         """The cameras' views (none if the scene has no cameras), the joint state and the keypoints."""
