@@ -12,9 +12,12 @@ from hgdagger.store.rerun_log import EpisodeRerun
 
 
 def schema_for(config: SceneConfig) -> Schema:
+    """The schema of a dataset recorded with `config`. Its keypoints are slots: slot k of a frame holds the
+    k-th keypoint of that episode's garment (Garment.keypoints), so one dataset holds every garment."""
+    count = len(config.episode_task().garment.keypoints())
     return Schema(fps=config.control_hz, cameras=tuple(config.cameras),
                   image_size=(config.image_height, config.image_width), state_names=STATE_NAMES,
-                  action_names=STATE_NAMES, keypoint_names=tuple(config.episode_task().garment.keypoints()))
+                  action_names=STATE_NAMES, keypoint_names=tuple(f"keypoint_{k}" for k in range(count)))
 
 
 def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, round_number: int = 0,

@@ -10,16 +10,21 @@ release the policy's stale chunk (and any inference in flight) is dropped and th
 fresh observation, holding the pose until its first chunk arrives. Episodes end on success, time limit or
 blow-up (or `mark_failure` / `reset`), are logged by the recorder, and the next starts with the next seed and
 the policy in control. Only steps with g = 1 become frames; every episode gets a row.
+
+`set_task` changes the garment from the next episode on: the session then builds the new task's scene (its
+`scene` is another object from then on) and records its episodes under the new task's instruction (unless
+reworded after the switch).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 
+from hgdagger.scene.garments import get_task
 from hgdagger.scene.observation import Observation
 from hgdagger.scene.sim import FoldingScene, StepInfo
 from hgdagger.store.recorder import Recorder
@@ -52,6 +57,9 @@ class SessionStatus:
     round: int | None
     policy: str
     operator: str
+    task: str  # the garment being folded
+    stage: str  # "stage k of n", the first not laid yet
+    next_task: str  # the garment of the next episode
     episode: int
     seed: int
     t: float
@@ -81,6 +89,7 @@ class Session:
         self.last_episode = ""
         self.results: list[dict] = []
         self.instruction = scene.instruction  # applied from the next episode on (see set_instruction)
+        self.task = scene.task.name  # likewise (see set_task)
         self._episode = -1
         self._takeovers = self._steps = self._human_steps = 0
         self._round = self._round_totals()
@@ -97,6 +106,10 @@ class Session:
     def start_episode(self, seed: int | None = None) -> None:
         seed = self.next_seed if seed is None else seed
         self.next_seed = seed + 1
+        if self.task != self.scene.task.name:
+            config = replace(self.scene.config, task=self.task)
+            self.scene.close()
+            self.scene = FoldingScene(config)
         self.scene.reset(seed)
         self.scene.instruction = self.instruction
         self.gate, self.last_info = False, None
@@ -121,6 +134,11 @@ class Session:
     def set_instruction(self, text: str) -> None:
         """Reword the instruction the policy gets and the episodes are recorded with, from the next episode."""
         self.instruction = " ".join(text.split()) or self.scene.task.instruction
+
+    def set_task(self, name: str) -> None:
+        """Fold task `name` from the next episode on, told its own instruction (an unknown name: UsageError)."""
+        task = get_task(name)
+        self.task, self.instruction = task.name, task.instruction
 
     def mark_failure(self) -> None:
         """End the episode as failed (the operator judged it lost) and start the next."""
@@ -207,8 +225,11 @@ class Session:
 
     def status(self) -> SessionStatus:
         r = self._round
+        stages = len(self.scene.task.stages)
+        stage = (self.last_info.outcome.stage if self.last_info is not None else 0) + 1
         return SessionStatus(
-            round=self.round, policy=self.policy.name, operator=self.operator.name, episode=self._episode,
+            round=self.round, policy=self.policy.name, operator=self.operator.name, task=self.scene.task.name,
+            stage=f"stage {stage} of {stages}", next_task=self.task, episode=self._episode,
             seed=int(self.scene.seed or 0), t=self.scene.t, gate=self.gate, takeovers=self._takeovers,
             round_episodes=r["episodes"], round_takeovers=r["takeovers"] + self._takeovers,
             round_steps=r["steps"] + self._steps, round_human_steps=r["human_steps"] + self._human_steps,

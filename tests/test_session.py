@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from hgdagger.demos import schema_for
+from hgdagger.errors import UsageError
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.operators import GatingConfig, ScriptedOperator, TeleopOperator
 from hgdagger.policy_controller import PolicyController
-from hgdagger.scene import FoldingScene, SceneConfig
+from hgdagger.scene import FoldingScene, SceneConfig, get_task
 from hgdagger.scene.observation import JOINT_INDEX
 from hgdagger.session import Session
 from hgdagger.store import Dataset, Recorder
@@ -63,6 +64,37 @@ def test_only_gated_steps_are_recorded_exactly(scene, tmp_path):
     assert reader.frames == len(actions) == 14
     np.testing.assert_allclose(reader.read("action"), np.array(actions, dtype=np.float32))
     assert session.status().round_human_steps == 14 and session.status().round_steps == 40
+
+
+def test_a_task_switch_brings_the_new_garment_next_episode_and_records_it_under_its_task(tmp_path):
+    config = SceneConfig(cameras=())
+    dataset = Dataset.create(tmp_path / "d", schema_for(config))
+    session = Session(FoldingScene(config), NoisyExpert(config), TeleopOperator(config),
+                      Recorder(dataset, 1, "noisy-expert"), seed=3, round_number=1)
+    with pytest.raises(UsageError, match="unknown task 'sock'"):
+        session.set_task("sock")
+    towel = session.scene
+    session.set_task("pants")
+    for _ in range(3):
+        session.tick()
+    assert session.scene is towel and session.status().next_task == "pants"  # the towel's episode runs on
+    session.take_over()
+    session.tick()
+    session.reset()
+    assert session.scene.task.name == "pants" and session.status().stage == "stage 1 of 2"
+    assert session.instruction == session.scene.instruction == get_task("pants").instruction
+    for k in range(4):
+        if k == 1:
+            session.take_over()
+        session.tick()
+    points = session.scene.keypoints().reshape(-1)
+    session.close()
+    towel.close()
+    table, reader = dataset.episode_table(1), dataset.reader(1)
+    assert [dataset.schema.tasks[k] for k in table["task_index"]] == [get_task("towel").instruction,
+                                                                     get_task("pants").instruction]
+    assert reader.segments()[:, 4].tolist() == table["task_index"].tolist()
+    assert np.allclose(reader.read("observation.keypoints")[-1], points, atol=0.01)  # the pants' keypoints
 
 
 def test_take_over_starts_from_the_commanded_pose_without_a_jump(scene, checkpoint):

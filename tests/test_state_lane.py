@@ -177,5 +177,5 @@ def test_keypoints_travel_through_lerobot_and_back(chains, tmp_path):
     r = hgdagger("import", "lerobot", "--repo", str(out), "--dataset", str(tmp_path / "back"), cwd=cwd)
     assert r.returncode == 0, r.stderr
     back = Dataset.open(tmp_path / "back")
-    assert back.schema.cameras == () and back.schema.keypoint_names[0] == "front_left"
+    assert back.schema.cameras == () and back.schema.keypoint_names[0] == "keypoint_0"
     np.testing.assert_allclose(back.reader(0).read("observation.keypoints"), stored, rtol=1e-6)

@@ -74,11 +74,11 @@ class OperatorApp:
         self.config = config
         dataset = Dataset.open_or_create(config.dataset, schema_for(config.scene))
         policy = load_policy(config.policy, config.scene, mode=config.executor)
-        self.scene = FoldingScene(config.scene)
+        scene = FoldingScene(config.scene)
         self.operator = TeleopOperator(config.scene)
         recorder = Recorder(dataset, config.round, policy=policy.name)
         seed = next_seed(config.dataset, config.round) if config.seed is None else config.seed
-        self.session = Session(self.scene, policy, self.operator, recorder, seed=seed, round_number=config.round)
+        self.session = Session(scene, policy, self.operator, recorder, seed=seed, round_number=config.round)
         self.where = f"`{config.dataset}` round {config.round}"
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.roles = OperatorRole()
@@ -100,6 +100,11 @@ class OperatorApp:
         self.frames_sent = 0
         self.training: str | None = None  # what "Close round & train" is doing, while it runs
         self.last_training = ""
+
+    @property
+    def scene(self) -> FoldingScene:
+        """The session's scene: another object after a change of garment (Session.set_task)."""
+        return self.session.scene
 
     @property
     def url(self) -> str:

@@ -52,9 +52,11 @@ def live_panel(status: SessionStatus, where: str) -> str:
     if status.round is None:
         where = "not recording (training)"
     rate = f"{status.intervention_rate:.1%}" if status.round_steps else "–"
+    switch = f" (next episode: **{status.next_task}**)" if status.next_task != status.task else ""
     return "\n".join([
         f"**Round** {status.round if status.round is not None else '–'} → {where}  ",
         f"**Policy** `{status.policy}`  ",
+        f"**Task** {status.task}, {status.stage}{switch}  ",
         f"**Episode** {status.episode} (seed {status.seed}) · **t** {status.t:5.1f} s · "
         f"**takeovers** {status.takeovers}  ",
         f"**This round** {status.round_episodes} episodes done · {status.round_takeovers} takeovers · "
@@ -99,9 +101,9 @@ class ClientControls:
                 self.hotkeys[name] = gui.add_command(name, hotkey=HOTKEYS[name])
                 self.hotkeys[name].on_trigger(self._queue_from(actions[name]))
         with gui.add_folder("Task", order=3):
-            # The session's scene is built for one task: it is chosen when the server starts.
-            self.task = gui.add_dropdown("Task", tuple(TASKS), initial_value=task, disabled=True,
-                                         hint="Chosen at start: hgdagger serve --task NAME")
+            self.task = gui.add_dropdown("Task", tuple(TASKS), initial_value=task,
+                                         hint="The garment folded from the next episode on")
+            self.task.on_update(self._queue_from(self._set_task))
             self.instruction = gui.add_text("Instruction", initial_value=instruction,
                                             hint="Applies from the next episode")
             self.instruction.on_update(self._queue_from(lambda s: s.set_instruction(self.instruction.value)))
@@ -111,6 +113,10 @@ class ClientControls:
             if self.operator:
                 self.commands.put(command)
         return handler
+
+    def _set_task(self, session: Session) -> None:
+        session.set_task(self.task.value)
+        self.instruction.value = session.instruction  # the new task's own, which the operator may reword
 
     @staticmethod
     def _toggle(session: Session, arm: str) -> None:
@@ -122,7 +128,7 @@ class ClientControls:
         self.operator = operator
         for button in self.buttons.values():
             button.disabled = not operator
-        self.instruction.disabled = not operator
+        self.instruction.disabled = self.task.disabled = not operator
         if operator and not self.gizmos:
             for arm in ARMS:
                 position, rotation = poses[arm]
@@ -153,6 +159,8 @@ class ClientControls:
     def update(self, status: SessionStatus, holder: int | None,
                poses: dict[str, tuple[np.ndarray, np.ndarray]], training: str = "") -> None:
         self.banner.content = banner(status, self.operator, holder)
+        if not self.operator and self.task.value != status.next_task:  # watchers see the operator's choice
+            self.task.value = status.next_task
         self.panel.content = live_panel(status, self.where) + (f"  \n**Round & train:** {training}" if training else "")
         if not status.gate:  # the gizmos follow the arms until the operator grabs one
             for arm, gizmo in self.gizmos.items():

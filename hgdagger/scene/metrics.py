@@ -32,7 +32,8 @@ IOU_CELL = 0.004  # m; the raster cell of the top-down shape comparison
 class FoldOutcome:
     """success: bool; progress in [0, 1]; errors: per move, xy distance (m) of the keypoint to its target;
     drift, width_ratio: of the targets of the stage being folded (the last once all are laid); shape_iou:
-    against the ideal folded shape, computed only once every other condition holds (else None)."""
+    against the ideal folded shape, computed only once every other condition holds (else None); stage: the
+    stage being folded (0: the first; the last once all are laid)."""
 
     success: bool
     progress: float
@@ -41,6 +42,7 @@ class FoldOutcome:
     width_ratio: float
     on_table: bool
     shape_iou: float | None = None
+    stage: int = 0
 
 
 def on_table(verts: np.ndarray) -> bool:
@@ -109,7 +111,7 @@ def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: 
         iou = shape_iou(g.triangles(), verts, layouts[-1])
         success = iou >= task.shape_iou
     progress = 1.0 if success else min(float(np.mean(stage_closeness)), 0.99)
-    return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table, iou)
+    return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table, iou, k)
 
 
 def _covered(tris: np.ndarray, verts: np.ndarray, points: np.ndarray) -> np.ndarray:

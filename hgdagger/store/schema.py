@@ -16,8 +16,9 @@ VERSION = 1
 class Schema:
     """fps: control rate; cameras: names in order (none: a collection that skipped the cameras, which only the
     low-dimensional lane can train on); image_size: (H, W); names: the 14 state/action names; keypoint_names:
-    the garment keypoints each frame holds the positions of (x, y, z each; none in datasets recorded before
-    keypoints were)."""
+    the garment keypoint slots each frame holds the positions of (x, y, z each; slot k is the k-th keypoint of
+    the episode's garment; none in datasets recorded before keypoints were; datasets recorded before slots
+    name the towel's keypoints)."""
 
     fps: float
     cameras: tuple[str, ...]
@@ -72,6 +73,8 @@ class Schema:
         """Raise a UsageError naming the first difference between this schema and `other` (tasks may differ)."""
         for name in ("fps", "cameras", "image_size", "state_names", "action_names", "keypoint_names", "version"):
             mine, theirs = getattr(self, name), getattr(other, name)
+            if name == "keypoint_names":  # slots, however a dataset names them: only their number must agree
+                mine, theirs = len(mine), len(theirs)
             if mine != theirs:
                 raise UsageError(f"schema mismatch in {where}: {name} is {mine!r} there but {theirs!r} here; "
                                  "record into a new dataset (--dataset NAME) or use matching settings.")

@@ -1,6 +1,7 @@
-"""The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds,
-Take over flips the gate, dragging a gizmo moves the arm, Release hands back, a second client only watches
-(and is promoted when the operator leaves), the dataset holds exactly the gated frames, and Close round & train
+"""The operator UI in a real headless Chromium (Debian's `chromium`, driven by playwright): live camera feeds
+that fit a 1280x720 window, the task selector switching garment at the next episode, Take over flips the
+gate, dragging a gizmo moves the arm, Release hands back, a second client only watches (and is promoted when
+the operator leaves), the dataset holds exactly the gated frames, and Close round & train
 switches to the policy trained on them.
 HGDAGGER_SCREENSHOT=PATH also saves the screenshot there."""
 
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 from hgdagger.demos import record_demos
-from hgdagger.scene import SceneConfig
+from hgdagger.scene import FoldingScene, SceneConfig, get_task
 from hgdagger.store import Dataset
 from hgdagger.training import untrained_checkpoint
 from ui.app import OperatorApp, ServeConfig
@@ -102,17 +103,22 @@ def test_operator_ui_end_to_end(app, tmp_path):
         client = next(iter(app.server.get_clients().values()))
         wait_for(lambda: app.controls[client.client_id].gizmos, what="the operator's gizmos")
 
-        # Three camera images, each updating (how fast is `bench session`'s question, not this test's).
-        for name in ("top", "left_wrist", "right_wrist"):
-            assert page.get_by_text(name, exact=True).is_visible()
+        # The three camera views in one picture, at the panel's top: all of it visible on a 1280x720 window.
+        page.set_viewport_size({"width": 1280, "height": 720})
+        assert page.get_by_text("top; below: left_wrist, right_wrist", exact=True).is_visible()
+        wait_for(lambda: (box := page.locator("img[src^='blob:']").bounding_box()) is not None
+                 and box["height"] >= 1.5 * SCENE.image_height and box["y"] >= 0
+                 and box["y"] + box["height"] <= 720,
+                 what="the camera views within a 1280x720 window")
+        page.set_viewport_size({"width": 1400, "height": 900})
+        # Updating (how fast is `bench session`'s question, not this test's).
         feeds = "els => els.filter(e => e.src.startsWith('blob:')).map(e => e.src)"
-        seen = [set() for _ in range(3)]
+        seen = set()
         end = time.time() + 180  # generous: on a busy machine the software-rendering browser is slow, not wrong
-        while time.time() < end and min(map(len, seen)) < 10:
-            for s, src in zip(seen, page.eval_on_selector_all("img", feeds), strict=True):
-                s.add(src)
+        while time.time() < end and len(seen) < 10:
+            seen.update(page.eval_on_selector_all("img", feeds))
             time.sleep(0.02)
-        assert all(len(s) >= 10 for s in seen), [len(s) for s in seen]
+        assert len(seen) >= 10, len(seen)
 
         # The policy's plan: each arm's next second drawn, redrawn as new chunks arrive, off by its checkbox.
         plan = app.plan
@@ -148,9 +154,27 @@ def test_operator_ui_end_to_end(app, tmp_path):
         time.sleep(0.5)
         assert not app.session.gate
 
+        # The task selector: the shirt comes with the next episode (the reset), the towel's episode runs on.
+        towel_vertices = len(app.view.cloth.vertices)
+        selector = page.get_by_role("combobox")
+        assert selector.input_value() == "towel"
+        press(selector)
+        page.get_by_role("option", name="shirt").click()
+        wait_for(lambda: app.session.task == "shirt", what="the task switch")
+        assert app.session.scene.task.name == "towel"
+        page.wait_for_selector("text=next episode: shirt", timeout=120_000)
+        texts = "els => els.map(e => e.value)"
+        wait_for(lambda: get_task("shirt").instruction in page.eval_on_selector_all("input", texts),
+                 what="the shirt's own instruction")
+        wait_for(lambda: watcher.get_by_role("combobox").input_value() == "shirt", what="the watcher to see it")
         episode = app.session.status().episode
         press(page.get_by_role("button", name="Reset (N)"))  # a fresh episode, 20 s ahead
         wait_for(lambda: app.session.status().episode > episode, what="the reset")
+        assert app.scene.task.name == "shirt"
+        wait_for(lambda: app.view.scene is app.scene and len(app.view.cloth.vertices) == len(app.scene.cloth())
+                 != towel_vertices,
+                 what="the shirt in the 3D view")
+        page.wait_for_selector("text=Task shirt, stage 1 of 2", timeout=120_000)
         press(page.get_by_role("button", name="Take over (T)"))
         wait_for(lambda: app.session.gate, what="the gate to flip")
         wait_for(lambda: not any(h.visible for h in app.plan.handles.values()), what="the plan hidden: a human drives")
@@ -202,3 +226,11 @@ def test_operator_ui_end_to_end(app, tmp_path):
     assert int(table["takeovers"].sum()) == len(reader.segments()) == 1
     actions = reader.read("action")
     assert np.ptp(actions[:, :6], axis=0).max() > 0.05  # the recorded frames carry the dragged arm's motion
+    # The takeover was in a shirt episode: it is recorded under the shirt's task, with the shirt's keypoints.
+    shirt = dataset.schema.tasks.index(get_task("shirt").instruction)
+    taken = table["takeovers"] > 0
+    assert table["task_index"][taken].tolist() == [shirt] and reader.segments()[0, 4] == shirt
+    assert dataset.schema.tasks[dataset.episode_table(0)["task_index"][0]] == get_task("towel").instruction
+    scene = FoldingScene(SceneConfig(task="shirt", cameras=()))
+    scene.reset(int(table["seed"][taken][0]))
+    assert np.allclose(reader.read("observation.keypoints")[0], scene.keypoints().reshape(-1), atol=0.05)
