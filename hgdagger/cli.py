@@ -514,6 +514,12 @@ def experiment(
     gate_quantile: Annotated[float, typer.Option(help="The discrepancy gate's threshold: this quantile of the "
                                                  "round-0 policy's discrepancy on its own folds (higher: "
                                                  "later takeovers).")] = 0.95,
+    gate_gripper_scale: Annotated[float, typer.Option(help="The discrepancy gate's metres of discrepancy per "
+                                                      "unit of gripper opening (lower: gripper timing "
+                                                      "matters less).")] = 0.1,
+    hands_resync: Annotated[float, typer.Option(help="m; > 0: at a takeover the operator's hands start from "
+                                                "the joint targets last sent, an arm whose watched command ran "
+                                                "further than this starting afresh (0: off).")] = 0.0,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
                                               "run side by side; `hgdagger report` joins them).")] = None,
     round0_from: Annotated[str | None, typer.Option(help="Start from another experiment's round 0 (its "
@@ -531,6 +537,7 @@ def experiment(
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
+                           gate_gripper_scale=gate_gripper_scale, hands_resync=hands_resync,
                            round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds

@@ -28,6 +28,7 @@ from hgdagger.demos import record_demos
 from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.operators.discrepancy import GATES, DiscrepancyConfig
+from hgdagger.operators.scripted import GatingConfig
 from hgdagger.report import baseline_report, report_conditions, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
@@ -70,6 +71,8 @@ class ExperimentConfig:
     gate: str = "failure"  # the simulated operator's gate (collect.simulated_operator)
     calibration_episodes: int = 10  # the discrepancy gate's round-0 rollouts that set its threshold
     gate_quantile: float = 0.95  # the threshold is this quantile of round 0's discrepancy on its own folds
+    gate_gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (DiscrepancyConfig)
+    hands_resync: float = 0.0  # m; > 0: the operator's hands resynchronise at a takeover (GatingConfig.resync)
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
     round0_from: Path | None = None  # start from this experiment's round 0 (demonstrations, checkpoint, evaluation)
 
@@ -79,6 +82,8 @@ class ExperimentConfig:
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
+        if self.gate_gripper_scale <= 0 or self.hands_resync < 0:
+            raise UsageError("experiment: --gate-gripper-scale must be positive and --hands-resync 0 or more.")
         if not 0 < self.gate_quantile < 1:
             raise UsageError(f"--gate-quantile {self.gate_quantile:g} is outside (0, 1); give e.g. 0.95 or 0.99.")
         if self.intervention_weight <= 0 or self.failed_weight < 0 or min(self.seed, self.eval_seed) < 0:
@@ -273,9 +278,10 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     from hgdagger.policy_controller import PolicyController
 
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
-    gate = DiscrepancyConfig(quantile=cfg.gate_quantile)
-    # A calibration copied with another experiment's round 0 is kept only if it used the same quantile.
-    if not kept.exists() or read_json(kept, "gate calibration").get("quantile") != gate.quantile:
+    gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale)
+    # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
+    found = read_json(kept, "gate calibration") if kept.exists() else {}
+    if (found.get("quantile"), found.get("gripper_scale", 0.1)) != (gate.quantile, gate.gripper_scale):
         say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
             f"demonstrations' seeds (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):
@@ -338,7 +344,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             if done < cfg.episodes_per_round:  # seeds from the chain's collection seed, after those already run
                 with log.timed(r, "collect"):
                     got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
-                                  seed=cfg.collection_seed(r) + done, gate=cfg.gate, discrepancy=gate)
+                                  seed=cfg.collection_seed(r) + done, gate=cfg.gate, discrepancy=gate,
+                                  gating=GatingConfig(resync=cfg.hands_resync))
                 log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "per_episode")})
         out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
         if finished(out):

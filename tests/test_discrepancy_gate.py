@@ -138,3 +138,25 @@ def test_at_a_takeover_the_expert_that_watched_takes_the_controls_at_the_demonst
 
     assert takeover_gap(watching=True) < 1e-6
     assert takeover_gap(watching=False) > 0.01
+
+
+def test_resynchronised_hands_take_over_from_the_commands_last_sent_without_a_jump(scene):
+    # While the drifting policy drives, the watching expert's own commands stay on its path, centimetres from
+    # the arm: as they are, the hands' first command jumps there; resynchronised, it starts at the arm's.
+    def first_jump(resync: float) -> float:
+        operator = simulated_operator("discrepancy", CONFIG, gating=GatingConfig(resync=resync),
+                                      discrepancy=DiscrepancyConfig(threshold=0.03))
+        session = Session(scene, Drifting(), operator, seed=3)
+        while operator.decide(scene, session.last_info, session.gate) != "take_over":
+            operator.before_tick(scene, session.gate, session.policy)
+            session.tick()
+            operator.after_tick(session.last_action, session.gate)
+        sent = operator.fk(scene.command)
+        session.take_over()
+        session.tick()
+        return max(np.linalg.norm(operator.fk(session.last_action)[a] - sent[a]) for a in GRIPPER_INDEX)
+
+    assert first_jump(resync=0.0) > 0.03
+    assert first_jump(resync=0.02) < 0.01
+    with pytest.raises(UsageError, match="resync"):
+        GatingConfig(resync=-0.01)

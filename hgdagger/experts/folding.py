@@ -109,14 +109,28 @@ class FoldingExpert:
         """Take control from the scene's current state (any moment of an episode)."""
         # Start from the joint targets last sent (not the measured pose), so taking over causes no jump.
         self.ik.set_joints(scene.command)
-        self.arms = {a: _Arm(pinch=self.ik.pinch_pose(a)[0], opening=scene.openings()[a], since=scene.t)
-                     for a in ARMS}
+        self.arms = {a: self._fresh(scene, a) for a in ARMS}
+
+    def resync(self, scene: FoldingScene, tolerance: float) -> None:
+        """Take the controls after watching (running in the shadow of another driver, its joint solutions
+        sent nowhere): the IK starts from the joint targets last sent, so the first command does not jump;
+        an arm whose own commanded pinch point had run further than `tolerance` (m) from theirs starts
+        afresh, its phase read from the state as `reset` does (its remembered phase belongs to where its own
+        command had gone); the others keep their phases."""
+        self.ik.set_joints(scene.command)
         for a, st in self.arms.items():
-            # Fingers commanded open and still opening, holding nothing, are letting go: wait in place as the
-            # expert that let go would.
-            letting_go = scene.command[GRIPPER_INDEX[a]] > RELEASE_OPENING and st.opening < self.config.let_go_opening
-            if letting_go and not scene.layers(a):
-                st.phase = "release"
+            if np.linalg.norm(st.pinch - self.ik.pinch_pose(a)[0]) > tolerance:
+                self.arms[a] = self._fresh(scene, a)
+
+    def _fresh(self, scene: FoldingScene, arm: str) -> _Arm:
+        """An arm's controller state read from the scene: commanded at the pose last sent (self.ik's joints)."""
+        st = _Arm(pinch=self.ik.pinch_pose(arm)[0], opening=scene.openings()[arm], since=scene.t)
+        # Fingers commanded open and still opening, holding nothing, are letting go: wait in place as the
+        # expert that let go would.
+        letting_go = scene.command[GRIPPER_INDEX[arm]] > RELEASE_OPENING and st.opening < self.config.let_go_opening
+        if letting_go and not scene.layers(arm):
+            st.phase = "release"
+        return st
 
     # -- deciding ------------------------------------------------------------------------------------------
     def _jobs(self, scene: FoldingScene, verts: np.ndarray) -> dict[str, _Job]:

@@ -160,4 +160,5 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
         scene.close()
     ticks = folded or every
     return {"threshold": float(np.quantile(ticks, gate.quantile)), "quantile": gate.quantile,
+            "gripper_scale": gate.gripper_scale,
             "episodes": episodes, "folded": folds, "ticks": len(ticks), "seed": seed}

@@ -19,7 +19,9 @@ expert started afresh at the takeover guesses its phase from the state and begin
 pose reached (in the swing out from home its commands trail the running expert's by up to 20 cm); its labels
 did twice the harm to a round (docs/benchmarks.md). The watching expert starts from the episode's first
 state and again from each handed-back pose (FoldingExpert.reset); `watching=False` starts one afresh at every
-takeover instead.
+takeover instead. While it watches, its commands drive no arm, so they run ahead of (or away from) the
+policy's: with `resync` > 0 it takes the controls from the joint targets last sent, and an arm whose own
+command had run further than `resync` from them starts afresh (FoldingExpert.resync).
 
 Once in control, it hands back
 only at a rest point, with neither gripper holding the cloth (the policy is never handed a carry half done):
@@ -64,9 +66,12 @@ class GatingConfig:
     max_control: float = 8.0
     lost_time: float = 1.0
     watching: bool = True  # the hands are the expert that watched (see the module's docstring)
+    resync: float = 0.0  # m; > 0: the watching hands resynchronise to the arms at a takeover (0: as they are)
 
     def __post_init__(self) -> None:
-        bad = [f.name for f in fields(self) if f.type != "bool" and getattr(self, f.name) <= 0]
+        if self.resync < 0:
+            raise UsageError("gating: resync is a distance, 0 (off) or more.")
+        bad = [f.name for f in fields(self) if f.type != "bool" and f.name != "resync" and getattr(self, f.name) <= 0]
         if bad:
             raise UsageError(f"gating parameters must be positive: {', '.join(bad)}.")
         if self.max_control < self.min_control:
@@ -97,6 +102,8 @@ class ScriptedOperator:
     def take_control(self, scene: FoldingScene) -> None:
         if self.config.watching and self._watching:
             self.expert, self.shadow = self.shadow, self.expert  # the expert that watched takes the controls
+            if self.config.resync:
+                self.expert.resync(scene, self.config.resync)
         else:
             self.expert.reset(scene)
         self._control_since = scene.t
