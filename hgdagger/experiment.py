@@ -274,14 +274,15 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     the failure gate."""
     if cfg.gate != "discrepancy":
         return None
-    from hgdagger.operators.discrepancy import calibrate_threshold
+    from hgdagger.operators.discrepancy import CALIBRATION, calibrate_threshold
     from hgdagger.policy_controller import PolicyController
 
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
     gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
-    if (found.get("quantile"), found.get("gripper_scale", 0.1)) != (gate.quantile, gate.gripper_scale):
+    if (found.get("rule"), found.get("quantile"), found.get("gripper_scale", 0.1)) != \
+            (CALIBRATION, gate.quantile, gate.gripper_scale):
         say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
             f"demonstrations' seeds (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):

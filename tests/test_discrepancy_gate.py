@@ -10,7 +10,7 @@ from hgdagger.experts import FoldingExpert
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators import GatingConfig
-from hgdagger.operators.discrepancy import DiscrepancyConfig, calibrate_threshold, discrepancy
+from hgdagger.operators.discrepancy import DiscrepancyConfig, calibrate_threshold, discrepancy, held_max
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.observation import GRIPPER_INDEX, HOME
 from hgdagger.session import Session
@@ -106,13 +106,16 @@ def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():
         simulated_operator("eager", CONFIG)
 
 
-def test_the_threshold_is_the_quantile_of_the_calibration_rollouts_discrepancy():
-    drifting = calibrate_threshold(Drifting(), SceneConfig(cameras=(), time_limit=3), 1, seed=3,
+def test_the_threshold_is_the_quantile_of_each_rollouts_largest_discrepancy_held_for_the_persist_time():
+    # What the gate would have had to exceed: the largest value a trace stays above for `ticks` ticks in a row.
+    assert held_max([0.0, 0.05, 0.05, 0.05, 0.01], 3) == 0.05 and held_max([0.0, 0.05, 0.05, 0.05, 0.01], 4) == 0.01
+    drifting = calibrate_threshold(Drifting(), SceneConfig(cameras=(), time_limit=3), 2, seed=3,
                                    gate=DiscrepancyConfig(quantile=0.5))
     expert = calibrate_threshold(NoisyExpert(CONFIG, sigma=0.0), SceneConfig(cameras=(), time_limit=3), 1, seed=3)
     assert expert["threshold"] == 0.0 and expert["ticks"] == 150  # 3 s of no departure at all (nothing folded)
-    # Half of the drifting policy's 150 ticks depart further than its median: it grows after 0.4 s.
-    assert drifting["ticks"] == 150 and drifting["threshold"] > 0.01 and drifting["folded"] == 0
+    # The drifting arm departs ever further after 0.4 s: each episode's held maximum is near its last value.
+    assert drifting["ticks"] == 300 and drifting["folded"] == 0 and len(drifting["held_max_all"]) == 2
+    assert drifting["threshold"] == pytest.approx(np.median(drifting["held_max_all"])) and drifting["threshold"] > 0.05
 
 
 @pytest.mark.parametrize("gate", ["failure", "discrepancy"])

@@ -15,9 +15,14 @@ points they command (forward kinematics) plus `gripper_scale` times the differen
   (hysteresis, as LazyDAgger hands back below a quarter of its takeover threshold); after `max_control` s at
   the next rest point in any case.
 
-The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the `quantile` of the
-per-tick discrepancy the round-0 policy shows, driving alone from the demonstrations' seeds, over the
-episodes it folded (every episode if it folded none).
+The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
+alone from the demonstrations' seeds, and each episode's largest discrepancy held for `persist` s (what the
+gate would have had to exceed to take over) is noted; the threshold is the `quantile` of those over the
+episodes it folded (every episode if it folded none). So a policy that behaves as it did in its own folds
+is taken over in about 1 - quantile of them. (A quantile of the per-tick discrepancy instead, as before,
+sat inside the range of the folded episodes' largest held values, so the gate took over in most episodes
+the policy would have folded: calibration episodes that folded held at most 1.9-4.8 cm, failing ones
+21-25 cm, and the per-tick 95th percentile was 4.7 cm.)
 """
 
 from __future__ import annotations
@@ -132,14 +137,26 @@ class DiscrepancyOperator(ScriptedOperator):
         return "time in control" if in_control >= cfg.max_control - 1e-9 else None
 
 
+CALIBRATION = "episode max held"  # the rule calibrate_threshold follows (a kept calibration names its rule)
+
+
+def held_max(trace: list[float], ticks: int) -> float:
+    """The largest value a discrepancy trace stayed above for `ticks` ticks in a row."""
+    t = np.asarray(trace)
+    if len(t) < ticks:
+        return float(t.min()) if len(t) else 0.0
+    return float(np.lib.stride_tricks.sliding_window_view(t, ticks).min(axis=1).max())
+
+
 def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
                         gate: DiscrepancyConfig | None = None) -> dict:
     """Run `policy` alone for `episodes` episodes from `seed` with the expert in the shadow; returns the
-    threshold (the gate's quantile of the per-tick discrepancy over the folded episodes, else over all) and
-    what it was computed from."""
+    threshold (the gate's quantile of each folded episode's largest discrepancy held for `persist` s, else
+    of every episode's) and what it was computed from."""
     gate = gate or DiscrepancyConfig()
     scene, shadow, fk = FoldingScene(config), FoldingExpert(scene_config=config), PinchPoints(config)
-    folded, every, folds = [], [], 0
+    ticks = int(round(gate.persist * config.control_hz)) + 1  # the gate acts once the time above reaches persist
+    folded, every, folds, count = [], [], 0, 0
     try:
         for k in range(episodes):
             scene.reset(seed + k)
@@ -153,12 +170,15 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
                 info = scene.step(action)
                 if info.done:
                     break
-            every += trace
+            peak = held_max(trace, ticks)
+            every.append(peak)
+            count += len(trace)
             if info.outcome.success and info.failure is None:
-                folded, folds = folded + trace, folds + 1
+                folded.append(peak)
+                folds += 1
     finally:
         scene.close()
-    ticks = folded or every
-    return {"threshold": float(np.quantile(ticks, gate.quantile)), "quantile": gate.quantile,
-            "gripper_scale": gate.gripper_scale,
-            "episodes": episodes, "folded": folds, "ticks": len(ticks), "seed": seed}
+    peaks = folded or every
+    return {"threshold": float(np.quantile(peaks, gate.quantile)), "rule": CALIBRATION, "quantile": gate.quantile,
+            "gripper_scale": gate.gripper_scale, "episodes": episodes, "folded": folds, "ticks": count,
+            "held_max_folded": folded, "held_max_all": every, "seed": seed}
