@@ -19,10 +19,9 @@ The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`)
 alone from the demonstrations' seeds, and each episode's largest discrepancy held for `persist` s (what the
 gate would have had to exceed to take over) is noted; the threshold is the `quantile` of those over the
 episodes it folded (every episode if it folded none). So a policy that behaves as it did in its own folds
-is taken over in about 1 - quantile of them. (A quantile of the per-tick discrepancy instead, as before,
-sat inside the range of the folded episodes' largest held values, so the gate took over in most episodes
-the policy would have folded: calibration episodes that folded held at most 1.9-4.8 cm, failing ones
-21-25 cm, and the per-tick 95th percentile was 4.7 cm.)
+is taken over in about 1 - quantile of them (from a handful of folds, the quantile is about their
+largest). A quantile of the per-tick discrepancy lay inside the range of those held maxima, so the gate
+took over in most folds (docs/benchmarks.md).
 """
 
 from __future__ import annotations
