@@ -172,7 +172,7 @@ def test_keypoints_travel_through_lerobot_and_back(chains, tmp_path):
     lr = LeRobotDataset(repo_id="local/lerobot", root=out)
     feature = lr.meta.features["observation.keypoints"]
     assert feature["shape"] == [27] or tuple(feature["shape"]) == (27,)
-    assert feature["names"][:3] == ["front_left.x", "front_left.y", "front_left.z"]
+    assert feature["names"][:3] == ["keypoint_0.x", "keypoint_0.y", "keypoint_0.z"]
     np.testing.assert_allclose(np.asarray(lr[0]["observation.keypoints"]), stored[0], rtol=1e-6)
     r = hgdagger("import", "lerobot", "--repo", str(out), "--dataset", str(tmp_path / "back"), cwd=cwd)
     assert r.returncode == 0, r.stderr
