@@ -117,8 +117,8 @@ def bench_session(seconds: float = 20.0) -> dict:
         "tick_work_ms_mean": float(work.mean()),
         "tick_work_ms_p99": float(np.percentile(work, 99)),
         "camera_fps_sent": frames / wall,
-        "camera_fps_in_client": shown / len(app.view.images) / wall,  # per camera image
-        "client_over_sent": shown / len(app.view.images) / max(frames, 1),
+        "camera_fps_in_client": shown / wall,  # camera pictures (every view in one) shown per s
+        "client_over_sent": shown / max(frames, 1),
         "human_steps_recorded": status.round_human_steps,
         "server_cpu_cores": cpu / wall,
         "peak_memory_mb": peak_memory_mb(),

@@ -281,7 +281,7 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
-    if (found.get("rule"), found.get("quantile"), found.get("gripper_scale", 0.1)) != \
+    if (found.get("rule"), found.get("quantile"), found.get("gripper_scale")) != \
             (CALIBRATION, gate.quantile, gate.gripper_scale):
         say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
             f"demonstrations' seeds (quantile {gate.quantile:g})")
@@ -289,7 +289,7 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
             found = calibrate_threshold(PolicyController(round_checkpoint(cfg.dataset, 0)), scene,
                                         cfg.calibration_episodes, cfg.demo_seed(), gate)
         write_json(kept, found)
-    return replace(gate, threshold=read_json(kept, "gate calibration")["threshold"])
+    return replace(gate, threshold=found["threshold"])
 
 
 def scene_for(cfg: ExperimentConfig) -> SceneConfig:

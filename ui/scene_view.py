@@ -65,8 +65,7 @@ class SceneView:
         self.cameras = tuple(obs.images)
         first, *rest = self.cameras
         label = f"{first}; below: {', '.join(rest)}" if rest else first
-        self.images = {"cameras": server.gui.add_image(mosaic(obs.images), label=label, format="jpeg",
-                                                       jpeg_quality=80, order=0.5)}
+        self.feed = server.gui.add_image(mosaic(obs.images), label=label, format="jpeg", jpeg_quality=80, order=0.5)
 
     def show(self, scene: FoldingScene) -> None:
         """Send the robot's links and the cloth of `scene` (again after a change of garment: its model differs)."""
@@ -109,5 +108,5 @@ class SceneView:
                     handle.position, handle.wxyz = d.xpos[body], d.xquat[body]
                 self.cloth.vertices = d.flexvert_xpos.astype(np.float32)
             if images is not None:
-                self.images["cameras"].image = mosaic(images)
+                self.feed.image = mosaic(images)
         self.server.flush()
