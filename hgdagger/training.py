@@ -21,25 +21,14 @@ from policy.checkpoint import load_checkpoint
 from policy.train import TrainConfig, train
 
 
-OFFSET_SAMPLES = 4096  # chunks whose offsets from their start state set a relative policy's action statistics
-
-
-def normalisation(ds: Dataset, rounds: list[int], cfg: PolicyConfig) -> tuple[np.ndarray, ...]:
-    """Mean and std of states and actions (and, in the state lane, of the keypoints) over the committed frames
-    of `rounds`, in the order VLAPolicy.set_normalisation takes them. The action dims a policy predicts
-    relative to the state get the statistics of what it predicts: a[t + k] - state[t] over whole chunks."""
-    names = ["observation.state", "action"] + (["observation.keypoints"] if cfg.lane == "state" else [])
+def normalisation(ds: Dataset, rounds: list[int], keypoints: bool = False) -> tuple[np.ndarray, ...]:
+    """Mean and std of states and actions (and, with `keypoints`, of the keypoints) over the committed frames
+    of `rounds`, in the order VLAPolicy.set_normalisation takes them."""
+    names = ["observation.state", "action"] + (["observation.keypoints"] if keypoints else [])
     stats = []
     for name in names:
         values = np.concatenate([ds.reader(n).read(name) for n in rounds])
         stats += [values.mean(0), values.std(0)]
-    if cfg.relative:
-        sampler = ChunkSampler(ds, rounds, cfg.horizon)
-        pick = np.random.default_rng(0).choice(len(sampler), size=min(OFFSET_SAMPLES, len(sampler)), replace=False)
-        batch = sampler.get(sampler.index[np.sort(pick)], images=False)
-        dims = list(cfg.relative)
-        offsets = batch.actions[..., dims] - batch.state[:, None, dims]
-        stats[2][dims], stats[3][dims] = offsets.mean((0, 1)), offsets.std((0, 1))
     return tuple(stats)
 
 
@@ -94,7 +83,7 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
             check_lane(cfg, ds, dataset)  # before its statistics are read from what the dataset may lack
             torch.manual_seed(seed)
             policy = VLAPolicy(cfg)
-            policy.set_normalisation(*normalisation(ds, rounds, cfg))
+            policy.set_normalisation(*normalisation(ds, rounds, keypoints=cfg.lane == "state"))
     except PolicyConfigError as e:
         raise UsageError(str(e)) from None
     check_lane(cfg, ds, dataset)
@@ -125,9 +114,6 @@ def untrained_checkpoint(out: Path, preset: str = "tiny") -> Path:
     mean = HOME.copy()
     mean[list(GRIPPER_INDEX.values())] = 0.9
     points = 3 * cfg.keypoints
-    offsets = mean.copy()
-    offsets[list(cfg.relative)] = 0.0  # a relative policy's arm joints stay where they are
-    policy.set_normalisation(mean, np.full(14, 0.05), offsets, np.full(14, 0.05), np.zeros(points),
-                             np.full(points, 0.1))
+    policy.set_normalisation(mean, np.full(14, 0.05), mean, np.full(14, 0.05), np.zeros(points), np.full(points, 0.1))
     save_checkpoint(policy, out)
     return out

@@ -18,7 +18,6 @@ def config_from_json(d: dict) -> PolicyConfig:
     b = dict(d.pop("backbone"))
     b["image_size"] = tuple(b["image_size"])
     d["cameras"] = tuple(d["cameras"])
-    d["relative"] = tuple(d.get("relative", ()))
     return PolicyConfig(backbone=BackboneConfig(**b), **d)
 
 

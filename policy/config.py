@@ -6,9 +6,6 @@ import difflib
 from dataclasses import dataclass, field
 
 
-ARM_JOINTS = (0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12)  # the ALOHA layout's arm joints (6 and 13: grippers)
-
-
 class PolicyConfigError(ValueError):
     """A bad policy configuration or preset name (the application turns it into exit code 2)."""
 
@@ -66,9 +63,6 @@ class PolicyConfig:
     max_text_tokens: int = 48
     lane: str = "image"
     keypoints: int = 0
-    # Action dims predicted as offsets from the same state dim at the chunk's start (the arm joints, say):
-    # near a target the offsets are small, so the flow's error on them is too. () predicts every dim as is.
-    relative: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.lane not in LANES:
@@ -83,10 +77,6 @@ class PolicyConfig:
             raise PolicyConfigError(f"rtc_max_delay {self.rtc_max_delay} must be in [0, horizon={self.horizon}).")
         if self.denoise_steps < 1:
             raise PolicyConfigError("denoise_steps must be at least 1.")
-        if any(not 0 <= i < min(self.state_dim, self.action_dim) for i in self.relative) or \
-                len(set(self.relative)) != len(self.relative):
-            raise PolicyConfigError(f"relative dims {self.relative} must be distinct action dims that the state "
-                                    "also has.")
 
     def aligned_layers(self, backbone_layers: int) -> list[int]:
         """Backbone layer each expert layer attends to: every other one (pruned) or all of them (full)."""
@@ -104,9 +94,6 @@ PRESETS: dict[str, PolicyConfig] = {
     # The state lane at the tiny preset's width: twice the state preset's, for a learner that must fit both
     # the demonstrations and the operator's recoveries.
     "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5),
-    # state-wide with the twelve arm joints predicted as offsets from the joint state (grippers as they are).
-    "state-relative": PolicyConfig(name="state-relative", lane="state", keypoints=9, cameras=(), denoise_steps=5,
-                                   relative=ARM_JOINTS),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),

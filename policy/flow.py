@@ -50,7 +50,7 @@ def flow_loss(policy: VLAPolicy, observation: torch.Tensor, instructions: list[s
     if draws > 1:
         state, actions, valid, delay = (x.repeat_interleave(draws, dim=0) for x in (state, actions, valid, delay))
     bsz, horizon, _ = actions.shape
-    a = policy.normalise_actions(actions, state)
+    a = (actions - policy.action_mean) / policy.action_std
     s = (state - policy.state_mean) / policy.state_std
     eps = torch.randn_like(a) if noise is None else noise
     t = sample_time(bsz, device=a.device) if t is None else t
@@ -77,20 +77,20 @@ def sample_actions(policy: VLAPolicy, observation: torch.Tensor, instructions: l
     s = (state - policy.state_mean) / policy.state_std
     prefix = policy.encode(observation, instructions, s)
     if draws > 1:
-        prefix, s, state = prefix.repeat(draws), s.repeat_interleave(draws, dim=0), state.repeat_interleave(draws, 0)
+        prefix, s = prefix.repeat(draws), s.repeat_interleave(draws, dim=0)
         committed = None if committed is None else committed.repeat_interleave(draws, dim=0)
     bsz = s.shape[0]
     x = torch.randn(bsz, horizon, cfg.action_dim, device=state.device) if noise is None else noise.clone()
     delay = torch.full((bsz,), d, device=state.device)
     if d:
-        x[:, :d] = policy.normalise_actions(committed, state)
+        x[:, :d] = (committed - policy.action_mean) / policy.action_std
     context = policy.expert.context(prefix, s)  # one backbone pass and one context for all steps
     steps = cfg.denoise_steps
     for k in range(steps):
         t = torch.full((bsz,), 1.0 - k / steps, device=state.device)
         v = policy.expert(prefix, s, x, token_times(t, delay, horizon), context)
         x[:, d:] = x[:, d:] - v[:, d:] / steps
-    out = policy.physical_actions(x, state)
+    out = x * policy.action_std + policy.action_mean
     if d:
         out[:, :d] = committed
     return out

@@ -280,23 +280,6 @@ class VLAPolicy(nn.Module):
             getattr(self, name).copy_(torch.as_tensor(value, dtype=torch.float32).clamp_min(1e-3)
                                       if name.endswith("std") else torch.as_tensor(value, dtype=torch.float32))
 
-    def normalise_actions(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """Physical action chunks (B, H, A) -> the flow's units: the `relative` dims less the state (B, S) at
-        the chunk's start, then normalised."""
-        if self.cfg.relative:
-            actions = actions.clone()
-            dims = list(self.cfg.relative)
-            actions[..., dims] -= state[:, None, dims]
-        return (actions - self.action_mean) / self.action_std
-
-    def physical_actions(self, x: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """The inverse of `normalise_actions`."""
-        actions = x * self.action_std + self.action_mean
-        if self.cfg.relative:
-            dims = list(self.cfg.relative)
-            actions[..., dims] += state[:, None, dims]
-        return actions
-
     def encode(self, observation: torch.Tensor, instructions: list[str], state: torch.Tensor) -> Prefix:
         """The prefix the expert attends to; `state` is normalised already."""
         if self.cfg.lane == "image":

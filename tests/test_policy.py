@@ -163,29 +163,6 @@ def test_save_then_load_gives_identical_actions(policy, batch, tmp_path):
     assert torch.equal(loaded.action_std, torch.full((A,), 0.5))
 
 
-def test_a_relative_policy_predicts_arm_joints_as_offsets_from_the_state_and_keeps_its_prefix():
-    torch.manual_seed(0)
-    policy = VLAPolicy(get_preset("state-relative")).eval()
-    g = torch.Generator().manual_seed(7)
-    state, actions = torch.randn(B, A, generator=g), torch.randn(B, H, A, generator=g)
-    arm = torch.zeros(A)
-    arm[list(policy.cfg.relative)] = 1.0
-    shift = 0.3 * arm
-    # Moving the arm and its targets together leaves what the flow sees unchanged; a gripper target does not.
-    same = policy.normalise_actions(actions + shift, state + shift)
-    assert torch.allclose(same, policy.normalise_actions(actions, state), atol=1e-6)
-    gripper = torch.zeros(A)
-    gripper[6] = 0.3
-    assert not torch.allclose(policy.normalise_actions(actions + gripper, state + gripper), same)
-    assert torch.allclose(policy.physical_actions(policy.normalise_actions(actions, state), state), actions, atol=1e-5)
-    committed = actions[:, :5]
-    with torch.no_grad():
-        chunk = sample_actions(policy, torch.randn(B, 27, generator=g), ["", ""], state, committed=committed, draws=2)
-    assert torch.equal(chunk[::2, :5], committed) and torch.equal(chunk[1::2, :5], committed)
-    with pytest.raises(PolicyConfigError, match="relative dims"):
-        PolicyConfig(relative=(3, 3))
-
-
 def test_presets_and_bad_config():
     assert get_preset("tiny").expert == "pruned"
     with pytest.raises(PolicyConfigError, match="Did you mean 'tiny'"):

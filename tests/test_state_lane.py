@@ -150,21 +150,15 @@ def test_the_image_lane_refuses_a_camera_less_dataset_and_the_state_lane_an_old_
     assert not (tmp_path / "y").exists()
 
 
-def test_the_wide_and_relative_state_presets_train_on_the_same_dataset(chains, tmp_path):
+def test_the_wide_state_preset_trains_on_the_same_dataset_at_twice_the_width(chains, tmp_path):
     cwd, _ = chains
-    presets = ("state", "state-wide", "state-relative")
-    for preset in presets:
+    for preset in ("state", "state-wide"):
         r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", preset, "--steps", "2", "--out",
                      str(tmp_path / preset), cwd=cwd)
         assert r.returncode == 0, r.stderr
-    saved = {p: json.loads((tmp_path / p / "config.json").read_text()) for p in presets}
-    assert {p: c["policy"]["backbone"]["hidden_size"] for p, c in saved.items()} == \
-        {"state": 64, "state-wide": 128, "state-relative": 128}
-    # The relative preset's arm-joint statistics are those of offsets from the chunk's start state: centred
-    # near 0 where the absolute targets of the shoulder lift (joint 1) are far from it.
-    absolute, relative = (np.array(saved[p]["normalisation"]["action_mean"]) for p in ("state-wide", "state-relative"))
-    assert abs(relative[1]) < 0.1 < abs(absolute[1]), (absolute[1], relative[1])
-    assert relative[6] == pytest.approx(absolute[6])  # grippers stay absolute
+    width = {p: json.loads((tmp_path / p / "config.json").read_text())["policy"]["backbone"]["hidden_size"]
+             for p in ("state", "state-wide")}
+    assert width == {"state": 64, "state-wide": 128}
 
 
 def test_keypoints_travel_through_lerobot_and_back(chains, tmp_path):
