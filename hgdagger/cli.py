@@ -495,6 +495,9 @@ def experiment(
     demo_episodes: Annotated[int, typer.Option(min=1, help="Expert demonstrations (round 0).")] = 60,
     bc_steps: Annotated[int, typer.Option(min=1, help="Training steps of round 0 (behaviour cloning).")] = 6000,
     round_steps: Annotated[int, typer.Option(min=1, help="Training steps of each later round.")] = 1500,
+    rounds_from_scratch: Annotated[bool, typer.Option(help="Train every round (and BC) afresh on all its data "
+                                                      "for --bc-steps, instead of continuing the last "
+                                                      "checkpoint for --round-steps.")] = False,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
     draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round.")] = 20,
@@ -533,7 +536,7 @@ def experiment(
 
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
-                           batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
+                           rounds_from_scratch=rounds_from_scratch, batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,

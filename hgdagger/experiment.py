@@ -32,6 +32,7 @@ from hgdagger.operators.scripted import GatingConfig
 from hgdagger.report import baseline_report, report_conditions, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
+    FRESH_LR,
     aggregate,
     baseline_dataset,
     collection_seed,
@@ -57,6 +58,7 @@ class ExperimentConfig:
     episodes_per_round: int = 20
     bc_steps: int = 6000  # round 0's behaviour cloning
     round_steps: int = 1500  # each later round continues from the previous checkpoint this many steps
+    rounds_from_scratch: bool = False  # each round (and BC) trains a fresh policy for bc_steps instead
     batch_size: int = 8
     draws: int = 1  # flow noise draws per sample (policy.train.TrainConfig.draws)
     eval_episodes: int = 20
@@ -106,6 +108,10 @@ class ExperimentConfig:
     def held_out(self) -> range:
         """The evaluation seeds: the same for every chain, so that chains pool seed by seed."""
         return range(self.eval_seed, self.eval_seed + self.eval_episodes)
+
+    def steps_of(self, r: int) -> int:
+        """Training steps of round r's checkpoint."""
+        return self.bc_steps if r == 0 or self.rounds_from_scratch else self.round_steps
 
     def demo_seed(self) -> int:
         return self.seed + CHAIN_SEEDS * self.chain
@@ -263,9 +269,10 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         if Dataset.open(bc).info(0).status == "open":
             Dataset.open(bc).seal(0)
         with log.timed("bc", "train"):
-            train_on_rounds(bc, [0], out, steps=steps, batch_size=cfg.batch_size, lr=CONTINUE_LR,
-                            parent=round_checkpoint(cfg.dataset, 0), failed_weight=cfg.failed_weight, draws=cfg.draws,
-                            resume=interrupted(out), seed=cfg.chain)
+            fresh = cfg.rounds_from_scratch  # as the chain's rounds: a fresh policy, or round 0's continued
+            train_on_rounds(bc, [0], out, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
+                            lr=FRESH_LR if fresh else CONTINUE_LR,
+                            parent=None if fresh else round_checkpoint(cfg.dataset, 0), failed_weight=cfg.failed_weight, draws=cfg.draws, resume=interrupted(out), seed=cfg.chain)
     _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
@@ -348,7 +355,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                                   seed=cfg.collection_seed(r) + done, gate=cfg.gate, discrepancy=gate,
                                   gating=GatingConfig(resync=cfg.hands_resync))
                 log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "per_episode")})
-        out, steps = round_checkpoint(path, r), cfg.bc_steps if r == 0 else cfg.round_steps
+        out, steps = round_checkpoint(path, r), cfg.steps_of(r)
         if finished(out):
             _say_if_trained_otherwise(out, r, _training_options(cfg, steps, chain_round=r), say)
         else:  # aggregate resumes a run that was cut short
@@ -359,7 +366,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
                     aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
-                              intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
+                              from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
                               draws=cfg.draws, seed=cfg.chain)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
         if r == 0:
@@ -372,7 +379,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
               "gate_threshold": None if gate is None else gate.threshold}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
-        _bc_baseline(cfg, scene, frames, cfg.rounds * cfg.round_steps, log, say)
+        _bc_baseline(cfg, scene, frames, cfg.bc_steps if cfg.rounds_from_scratch else cfg.rounds * cfg.round_steps,
+                     log, say)
         result["bc_baseline"] = baseline_report(path, conditions)
     out = report_root(path)
     files = write_report(path, rows, out, result.get("bc_baseline"))

@@ -129,6 +129,24 @@ def test_a_looser_gate_quantile_recalibrates_a_copied_round_0(chains):
     assert not (cwd / "bad").exists()
 
 
+def test_rounds_from_scratch_train_each_round_and_bc_afresh_on_all_their_data(chains):
+    cwd, _ = chains
+    args = list(EXPERIMENT)
+    args[args.index("--rounds") + 1] = "1"
+    args[args.index("--bc-steps") + 1] = "3"
+    del args[args.index("--chains"):args.index("--chains") + 2]
+    r = hgdagger(*args, "--chain", "0", "--dataset", "./fresh", "--round0-from", "./exp", "--rounds-from-scratch",
+                 cwd=cwd)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ckpt = cwd / "checkpoints"
+    for name in ("fresh-chain0/round_001", "fresh-chain0-bc/round_000"):
+        lineage = json.loads((ckpt / name / "lineage.json").read_text())
+        assert lineage["parent"] is None and lineage["train"]["steps"] == 3, (name, lineage)
+    assert json.loads((ckpt / "fresh-chain0/round_001/lineage.json").read_text())["rounds"].keys() == {"0", "1"}
+    continued = json.loads((ckpt / "exp-chain0/round_001/lineage.json").read_text())
+    assert continued["parent"].endswith("exp-chain0/round_000") and continued["train"]["steps"] == 2
+
+
 def test_the_image_lane_refuses_a_camera_less_dataset_and_the_state_lane_an_old_one(chains, tmp_path):
     cwd, _ = chains
     r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", "tiny", "--steps", "1", "--out", str(tmp_path / "x"),
