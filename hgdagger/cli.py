@@ -536,7 +536,8 @@ def experiment(
 
     cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
-                           rounds_from_scratch=rounds_from_scratch, batch_size=batch_size, draws=draws, eval_episodes=eval_episodes, eval_seed=eval_seed,
+                           rounds_from_scratch=rounds_from_scratch, batch_size=batch_size, draws=draws,
+                           eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,

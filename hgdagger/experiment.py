@@ -272,7 +272,8 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             fresh = cfg.rounds_from_scratch  # as the chain's rounds: a fresh policy, or round 0's continued
             train_on_rounds(bc, [0], out, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
                             lr=FRESH_LR if fresh else CONTINUE_LR,
-                            parent=None if fresh else round_checkpoint(cfg.dataset, 0), failed_weight=cfg.failed_weight, draws=cfg.draws, resume=interrupted(out), seed=cfg.chain)
+                            parent=None if fresh else round_checkpoint(cfg.dataset, 0),
+                            failed_weight=cfg.failed_weight, draws=cfg.draws, resume=interrupted(out), seed=cfg.chain)
     _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
@@ -366,7 +367,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
                     aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
-                              from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
+                              from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight,
+                              failed_weight=cfg.failed_weight,
                               draws=cfg.draws, seed=cfg.chain)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
         if r == 0:
