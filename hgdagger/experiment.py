@@ -113,6 +113,10 @@ class ExperimentConfig:
         """Training steps of round r's checkpoint."""
         return self.bc_steps if r == 0 or self.rounds_from_scratch else self.round_steps
 
+    def baseline_steps(self) -> int:
+        """The BC baseline's steps: a fresh policy's, or as many as the chain's continued rounds together."""
+        return self.bc_steps if self.rounds_from_scratch else self.rounds * self.round_steps
+
     def demo_seed(self) -> int:
         return self.seed + CHAIN_SEEDS * self.chain
 
@@ -368,8 +372,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 with log.timed(r, "train"):
                     aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
                               from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight,
-                              failed_weight=cfg.failed_weight,
-                              draws=cfg.draws, seed=cfg.chain)
+                              failed_weight=cfg.failed_weight, draws=cfg.draws, seed=cfg.chain)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
         if r == 0:
             gate = _gate_threshold(cfg, scene, log, say)
@@ -381,8 +384,7 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
               "gate_threshold": None if gate is None else gate.threshold}
     if cfg.baseline:
         frames = sum(row["frames"] for row in rows)
-        _bc_baseline(cfg, scene, frames, cfg.bc_steps if cfg.rounds_from_scratch else cfg.rounds * cfg.round_steps,
-                     log, say)
+        _bc_baseline(cfg, scene, frames, cfg.baseline_steps(), log, say)
         result["bc_baseline"] = baseline_report(path, conditions)
     out = report_root(path)
     files = write_report(path, rows, out, result.get("bc_baseline"))
