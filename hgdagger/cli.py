@@ -19,6 +19,8 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="Human-gated DAgger for a flow-matching VLA folding cloth in MuJoCo.")
 _state = {"debug": False}
 DRAWS_HELP = "Flow noise draws per sample and backbone pass (more signal per step for a little more time)."
+TASKS_HELP = ("Task name, or several comma-separated (towel,shirt): each seed then runs on every task in turn, "
+              "and the figures come per task as well.")
 TIME_LIMIT_HELP = "Seconds of simulated time an episode may run (default: the task's, 20 s for the towel)."
 CAMERAS_HELP = ("Render and record the three cameras (--no-cameras: only the joint state and the keypoints, "
                 "for the state lane; default: as the dataset was recorded).")
@@ -53,8 +55,8 @@ def _emit(result: dict, as_json: bool, render) -> None:
 @app.command("eval")
 def eval_(
     policy: Annotated[str, typer.Option(help="'expert' (the scripted expert) or a checkpoint folder.")] = "expert",
-    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
-    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes.")] = 10,
+    task: Annotated[str, typer.Option(help=TASKS_HELP)] = "towel",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of episodes (per task).")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
     crumple: Annotated[bool, typer.Option(help="Drop the cloth from a height before each episode.")] = False,
     perturb: Annotated[float, typer.Option(min=0.0, help="Seconds of random arm motion before the policy.")] = 0.0,
@@ -73,25 +75,25 @@ def eval_(
 
     from hgdagger.evaluate import evaluate, evaluate_checkpoint, evaluation_record
     from hgdagger.experts import FoldingExpert
-    from hgdagger.scene import SceneConfig, get_task
+    from hgdagger.scene import SceneConfig, parse_tasks
 
     if seed < 0:
         raise UsageError(f"seed {seed} is negative; use a seed >= 0.")
-    get_task(task)
+    tasks = parse_tasks(task)
     h, w = _image_size(image_size)
-    config = SceneConfig(task=task, image_height=h, image_width=w, crumple=crumple, time_limit=time_limit)
+    config = SceneConfig(task=tasks[0], image_height=h, image_width=w, crumple=crumple, time_limit=time_limit)
     if policy != "expert" and not (Path(policy) / "model.safetensors").exists():
         raise UsageError(f"no checkpoint at {policy!r}; pass --policy expert or a checkpoint folder.")
     with Progress(transient=True, disable=as_json) as bar:
-        job = bar.add_task(f"{policy} on {task}", total=episodes)
+        job = bar.add_task(f"{policy} on {task}", total=episodes * len(tasks))
         advance = lambda r: bar.advance(job)  # noqa: E731
         if policy == "expert":
             summary = evaluate(config, lambda: FoldingExpert(scene_config=config), episodes, seed, perturb,
-                               progress=advance)
+                               progress=advance, tasks=tasks)
             result = evaluation_record(policy, config, seed, perturb, summary)
         else:  # a checkpoint's figures are also kept in its folder
             result = evaluate_checkpoint(Path(policy), config, episodes, seed, perturb, progress=advance,
-                                         commit=commit)
+                                         commit=commit, tasks=tasks)
     if result.get("seeds_in_training"):
         print(f"hgdagger: warning: {result['seeds_in_training']} of these {episodes} seeds are those of episodes "
               f"{policy} trained on (its lineage.json names the rounds); for held-out figures pick a --seed "
@@ -100,12 +102,15 @@ def eval_(
     def render(r: dict) -> None:
         from hgdagger.stats import wilson_interval
 
-        folded = sum(e["success"] for e in r["results"])
-        low, high = wilson_interval(folded, r["episodes"])
-        print(f"{policy} on {task}: success {r['success_rate']:.0%} ({folded} of {r['episodes']} episodes, "
-              f"95 % interval {low:.0%}-{high:.0%}), "
-              f"mean completion time {r['mean_completion_time']:.2f} s (failures count as {r['time_limit']:g} s), "
-              f"mean fold progress {r['mean_progress']:.2f}")
+        rows = [(task, r)] + (list(r["tasks"].items()) if len(r["tasks"]) > 1 else [])
+        for k, (name, figures) in enumerate(rows):
+            folded = round(figures["success_rate"] * figures["episodes"])
+            low, high = wilson_interval(folded, figures["episodes"])
+            limit = "each task's limit" if k == 0 and len(rows) > 1 else f"{figures['time_limit']:g} s"
+            print(f"{policy} on {name}: success {figures['success_rate']:.0%} ({folded} of {figures['episodes']} "
+                  f"episodes, 95 % interval {low:.0%}-{high:.0%}), mean completion time "
+                  f"{figures['mean_completion_time']:.2f} s (failures count as {limit}), "
+                  f"mean fold progress {figures['mean_progress']:.2f}")
 
     _emit(result, as_json, render)
 
@@ -119,8 +124,8 @@ def dataset_path(name: str) -> Path:
 
 @app.command()
 def demos(
-    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
-    episodes: Annotated[int, typer.Option(min=1, help="Number of expert episodes.")] = 20,
+    task: Annotated[str, typer.Option(help=TASKS_HELP)] = "towel",
+    episodes: Annotated[int, typer.Option(min=1, help="Number of expert episodes (per task).")] = 20,
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
     seed: Annotated[int, typer.Option(min=0, help="Seed of the first episode.")] = 0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
@@ -133,12 +138,15 @@ def demos(
     from rich.progress import Progress
 
     from hgdagger.demos import record_demos
+    from hgdagger.scene import parse_tasks
 
     path = dataset_path(dataset)
-    config = _session_scene(task, image_size, path, time_limit, cameras)
+    tasks = parse_tasks(task)
+    config = _session_scene(tasks[0], image_size, path, time_limit, cameras)
     with Progress(disable=as_json) as bar:
-        job = bar.add_task(f"demos -> {path}", total=episodes)
-        rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job), rerun=rerun)
+        job = bar.add_task(f"demos -> {path}", total=episodes * len(tasks))
+        rows = record_demos(path, config, episodes, seed, progress=lambda r: bar.advance(job), rerun=rerun,
+                            tasks=tasks)
     result = {"dataset": str(path), "round": 0, "episodes": len(rows),
               "frames": int(sum(r["human_steps"] for r in rows)),
               "success_rate": sum(r["success"] for r in rows) / len(rows)}

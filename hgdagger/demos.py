@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from hgdagger.experts import FoldingExpert
@@ -21,16 +22,18 @@ def schema_for(config: SceneConfig) -> Schema:
 
 
 def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, round_number: int = 0,
-                 progress: Callable[[dict], None] | None = None, rerun: Path | None = None) -> list[dict]:
-    """Record `episodes` expert episodes (seeds seed, seed+1, ...) into round `round_number` of `path`;
-    with `rerun`, also one .rrd per episode in that folder."""
+                 progress: Callable[[dict], None] | None = None, rerun: Path | None = None,
+                 tasks: tuple[str, ...] = ()) -> list[dict]:
+    """Record `episodes` expert episodes (seeds seed, seed+1, ...) of each of `tasks` (default: the config's
+    task) into round `round_number` of `path`, the tasks mixed seed by seed; with `rerun`, also one .rrd per
+    episode in that folder."""
+    scenes = [FoldingScene(replace(config, task=t)) for t in tasks or (config.task,)]
     dataset = Dataset.open_or_create(path, schema_for(config))
-    scene = FoldingScene(config)
     expert = FoldingExpert(scene_config=config)
     rows = []
     try:
         with Recorder(dataset, round_number, policy="expert") as rec:
-            for i in range(episodes):
+            for i, scene in ((i, scene) for i in range(episodes) for scene in scenes):
                 scene.reset(seed + i)
                 expert.reset(scene)
                 index = rec.begin_episode(seed + i, scene.task.instruction)
@@ -54,5 +57,6 @@ def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, roun
                 if progress is not None:
                     progress(rows[-1])
     finally:
-        scene.close()
+        for scene in scenes:
+            scene.close()
     return rows

@@ -2,14 +2,15 @@
 
 A controller is anything with `reset(scene)` and `action(scene) -> (14,) joint targets`; the scripted
 expert reads privileged state through the scene, a policy reads `scene.observe()`. Episode i of a run
-with seed S uses seed S + i, so runs are reproducible and seed ranges can be held out.
+with seed S uses seed S + i, so runs are reproducible and seed ranges can be held out. A run over several
+tasks runs each seed on every task in turn (so each task sees the seeds a run of it alone would).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -37,12 +38,14 @@ class EpisodeResult:
     progress: float
     failure: str | None
     wall_time: float
+    task: str = "towel"
 
 
 @dataclass(frozen=True)
 class EvalSummary:
     """`mean_progress`: the fold's progress at the end of each episode (1.0 on success), averaged; finer
-    grained than the success rate while a policy rarely finishes."""
+    grained than the success rate while a policy rarely finishes. `tasks`: the same figures per task (each
+    with its own time limit), in the order the tasks were given."""
 
     episodes: int
     success_rate: float
@@ -50,11 +53,20 @@ class EvalSummary:
     mean_progress: float
     time_limit: float
     results: tuple[EpisodeResult, ...]
+    tasks: dict[str, dict] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["results"] = [asdict(r) for r in self.results]
         return d
+
+
+def _figures(results: list[EpisodeResult], limit: float) -> dict:
+    return {"episodes": len(results),
+            "success_rate": float(np.mean([r.success for r in results])) if results else 0.0,
+            "mean_completion_time": float(np.mean([r.duration for r in results])) if results else limit,
+            "mean_progress": float(np.mean([r.progress for r in results])) if results else 0.0,
+            "time_limit": limit}
 
 
 def run_episode(scene: FoldingScene, controller: Controller, seed: int, perturb: float = 0.0) -> EpisodeResult:
@@ -80,7 +92,7 @@ def run_episode(scene: FoldingScene, controller: Controller, seed: int, perturb:
     success = info.outcome.success and info.failure is None
     duration = info.t if success else scene.task.time_limit
     return EpisodeResult(seed, success, duration, steps, info.outcome.progress, info.failure,
-                         time.perf_counter() - start)
+                         time.perf_counter() - start, scene.task.name)
 
 
 def evaluate(
@@ -90,50 +102,53 @@ def evaluate(
     seed: int,
     perturb: float = 0.0,
     progress: Callable[[EpisodeResult], None] | None = None,
+    tasks: tuple[str, ...] = (),
 ) -> EvalSummary:
-    """Run `episodes` episodes with seeds seed, seed+1, ...; `progress` is called after each."""
-    scene = FoldingScene(config)
+    """Run `episodes` episodes with seeds seed, seed+1, ... on each of `tasks` (default: the config's task),
+    seed by seed; `progress` is called after each episode."""
+    tasks = tasks or (config.task,)
+    scenes = {t: FoldingScene(replace(config, task=t)) for t in tasks}
     controller = make_controller()
     results = []
     try:
         for i in range(episodes):
-            result = run_episode(scene, controller, seed + i, perturb)
-            results.append(result)
-            if progress is not None:
-                progress(result)
+            for scene in scenes.values():
+                result = run_episode(scene, controller, seed + i, perturb)
+                results.append(result)
+                if progress is not None:
+                    progress(result)
     finally:
-        scene.close()
-    limit = scene.task.time_limit
-    return EvalSummary(
-        episodes=episodes,
-        success_rate=float(np.mean([r.success for r in results])) if results else 0.0,
-        mean_completion_time=float(np.mean([r.duration for r in results])) if results else limit,
-        mean_progress=float(np.mean([r.progress for r in results])) if results else 0.0,
-        time_limit=limit,
-        results=tuple(results),
-    )
+        for scene in scenes.values():
+            scene.close()
+    limits = {t: scene.task.time_limit for t, scene in scenes.items()}
+    per_task = {t: _figures([r for r in results if r.task == t], limit) for t, limit in limits.items()}
+    return EvalSummary(**_figures(results, max(limits.values())) | {"episodes": len(results)},
+                       results=tuple(results), tasks=per_task)
 
 
 def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: float, summary: EvalSummary,
                       commit: int | None = None) -> dict:
     """What `hgdagger eval` prints and a checkpoint keeps: the run's settings and its summary."""
-    return {"policy": policy, "task": config.task, "seed": seed, "crumple": config.crumple, "perturb": perturb,
-            "image_size": [config.image_height, config.image_width], "commit": commit, **summary.to_dict()}
+    return {"policy": policy, "task": ",".join(summary.tasks) or config.task, "seed": seed,
+            "crumple": config.crumple, "perturb": perturb, "image_size": [config.image_height, config.image_width],
+            "commit": commit, **summary.to_dict()}
 
 
 def evaluate_checkpoint(checkpoint, config: SceneConfig, episodes: int, seed: int, perturb: float = 0.0,
-                        progress: Callable[[EpisodeResult], None] | None = None, commit: int | None = None) -> dict:
+                        progress: Callable[[EpisodeResult], None] | None = None, commit: int | None = None,
+                        tasks: tuple[str, ...] = ()) -> dict:
     """`evaluate` a checkpoint folder (chunks executed synchronously, `commit` planned actions kept at each
     replan; None: the policy's default) and keep the summary in its folder. `seeds_in_training` counts the
-    episodes whose seed the checkpoint trained on (not held out)."""
+    episodes whose seed the checkpoint trained on (not held out), on any task."""
     from hgdagger.policy_controller import PolicyController
     from hgdagger.rounds import save_evaluation, training_seeds
 
     controller = PolicyController(checkpoint, commit=commit)  # a bad commit is refused before any episode
     if controller.policy.cfg.lane == "state":
         config = replace(config, cameras=())  # it sees no camera: render none
-    summary = evaluate(config, lambda: controller, episodes, seed, perturb, progress=progress)
+    summary = evaluate(config, lambda: controller, episodes, seed, perturb, progress=progress, tasks=tasks)
     result = evaluation_record(str(checkpoint), config, seed, perturb, summary, commit=controller.commit)
-    result["seeds_in_training"] = len(training_seeds(Path(checkpoint)) & set(range(seed, seed + episodes)))
+    trained = training_seeds(Path(checkpoint)) & set(range(seed, seed + episodes))
+    result["seeds_in_training"] = len(trained) * len(summary.tasks)
     save_evaluation(checkpoint, result)
     return result

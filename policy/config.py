@@ -63,14 +63,16 @@ class PolicyConfig:
     max_text_tokens: int = 48
     lane: str = "image"
     keypoints: int = 0
+    instruction_token: bool = False  # the state lane also reads the instruction (one checkpoint, many tasks)
 
     def __post_init__(self) -> None:
         if self.lane not in LANES:
             raise PolicyConfigError(f"lane must be one of {', '.join(LANES)}, not {self.lane!r}.")
         if self.lane == "state" and (self.keypoints < 1 or self.cameras or self.backbone.path is not None):
             raise PolicyConfigError("the state lane needs keypoints >= 1, no cameras and no backbone weights.")
-        if self.lane == "image" and (self.keypoints or not self.cameras):
-            raise PolicyConfigError("the image lane needs cameras and takes no keypoints.")
+        if self.lane == "image" and (self.keypoints or not self.cameras or self.instruction_token):
+            raise PolicyConfigError("the image lane needs cameras, takes no keypoints and reads its instruction "
+                                    "through the backbone (no instruction_token).")
         if self.expert not in ("pruned", "full"):
             raise PolicyConfigError(f"expert must be 'pruned' or 'full', not {self.expert!r}.")
         if not 0 <= self.rtc_max_delay < self.horizon:
@@ -86,14 +88,16 @@ class PolicyConfig:
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(),
-    # The low-dimensional lane: the same kind of expert, half as wide, on the joint state and nine towel
-    # keypoints, sampled in 5 Euler steps: a CPU runs a chain in minutes (docs/policy.md, State lane).
+    # The low-dimensional lane: the same kind of expert, half as wide, on the joint state, the nine keypoints of
+    # the garment and the instruction, sampled in 5 Euler steps: a CPU runs a chain in minutes (docs/policy.md).
     "state": PolicyConfig(name="state", lane="state", keypoints=9, cameras=(), denoise_steps=5,
+                          instruction_token=True,
                           backbone=BackboneConfig(hidden_size=64, heads=2, kv_heads=1, head_dim=32,
                                                   intermediate_size=128)),
     # The state lane at the tiny preset's width: twice the state preset's, for a learner that must fit both
     # the demonstrations and the operator's recoveries.
-    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5),
+    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5,
+                               instruction_token=True),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),

@@ -159,12 +159,15 @@ class Backbone(nn.Module):
 class StateEncoder(nn.Module):
     """The state lane's stand-in for the backbone: one token per garment keypoint (its position, plus a learned
     embedding of which keypoint it is) and one of the joint state, through a decoder of the tiny backbone's
-    text structure -> the same per-layer K/V prefix the action expert attends to."""
+    text structure -> the same per-layer K/V prefix the action expert attends to. With
+    `cfg.instruction_token`, a first token is the mean of the instruction's byte embeddings: one checkpoint
+    then tells the tasks apart by what it is told, as the image lane does, at the cost of one token."""
 
     def __init__(self, cfg: PolicyConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.qwen_config = tiny_qwen3vl_config(cfg, ByteTokenizer(max_length=cfg.max_text_tokens))
+        self.tokenizer = ByteTokenizer(max_length=cfg.max_text_tokens)
+        self.qwen_config = tiny_qwen3vl_config(cfg, self.tokenizer)
         self.model = Qwen3VLTextModel(self.qwen_config.text_config)
         d = self.text_config.hidden_size
         self.point_in = nn.Linear(3, d)
@@ -175,11 +178,17 @@ class StateEncoder(nn.Module):
     def text_config(self):
         return self.qwen_config.text_config
 
-    def forward(self, keypoints: torch.Tensor, state: torch.Tensor) -> Prefix:
-        """Normalised keypoints (B, 3K) and state (B, S) -> the prefix of K + 1 tokens."""
+    def forward(self, keypoints: torch.Tensor, state: torch.Tensor, instructions: list[str]) -> Prefix:
+        """Normalised keypoints (B, 3K), state (B, S) and B instructions -> the prefix of K + 1 tokens (K + 2
+        with the instruction token)."""
         bsz = keypoints.shape[0]
         points = self.point_in(keypoints.reshape(bsz, self.cfg.keypoints, 3))
         tokens = torch.cat([points, self.state_in(state)[:, None]], dim=1) + self.which
+        if self.cfg.instruction_token:
+            ids, mask = (torch.from_numpy(a).to(tokens.device) for a in self.tokenizer.encode(instructions))
+            weight = mask.float() / mask.sum(dim=1, keepdim=True).clamp_min(1)
+            told = torch.einsum("bt,btd->bd", weight, self.model.embed_tokens(ids))
+            tokens = torch.cat([told[:, None], tokens], dim=1)
         mask = torch.ones(bsz, tokens.shape[1], dtype=torch.bool, device=tokens.device)
         cache = self.model(inputs_embeds=tokens, attention_mask=mask.long(), use_cache=True).past_key_values
         return Prefix([layer.keys for layer in cache.layers], [layer.values for layer in cache.layers], mask,
@@ -284,7 +293,7 @@ class VLAPolicy(nn.Module):
         """The prefix the expert attends to; `state` is normalised already."""
         if self.cfg.lane == "image":
             return self.backbone(observation, instructions)
-        return self.backbone((observation.float() - self.keypoints_mean) / self.keypoints_std, state)
+        return self.backbone((observation.float() - self.keypoints_mean) / self.keypoints_std, state, instructions)
 
     def forward(self, observation: torch.Tensor, instructions: list[str], state: torch.Tensor, actions: torch.Tensor,
                 times: torch.Tensor) -> torch.Tensor:

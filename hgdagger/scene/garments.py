@@ -208,3 +208,14 @@ def get_task(name: str) -> Task:
     if name not in TASKS:
         raise unknown_name("task", name, TASKS)
     return TASKS[name]
+
+
+def parse_tasks(text: str) -> tuple[str, ...]:
+    """Comma-separated task names (`towel,shirt`), in the order given; an unknown or repeated name is a
+    UsageError."""
+    names = tuple(n.strip() for n in text.split(","))
+    for name in names:
+        get_task(name)
+    if len(set(names)) != len(names):
+        raise UsageError(f"--task {text!r} names a task twice; name each at most once.")
+    return names
