@@ -28,6 +28,7 @@ GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of fa
              "the policy's commanded motion departs from the expert's).")
 PRESET_HELP = ("Policy preset: 'tiny' (the image lane), 'state' (the low-dimensional lane; renders no camera) or "
                "'state-wide' (that lane at the tiny width).")
+BALANCE_HELP = "Draw every task's frames together as often as any other task's, whatever their counts."
 FAILED_WEIGHT_HELP = ("Draw each frame of an episode that did not fold this many times as often as one of an "
                       "episode that did (0 leaves them out); 1 = plain.")
 
@@ -219,7 +220,8 @@ def collect(
     policy: Annotated[str | None, typer.Option(help="Checkpoint folder, 'expert' or 'noisy-expert' (default: "
                                                "the newest aggregated checkpoint, else noisy-expert).")] = None,
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "towel",
-    task: Annotated[str, typer.Option(help="Task name.")] = "towel",
+    task: Annotated[str, typer.Option(help="Task name, or several comma-separated (towel,shirt), taking turns "
+                                      "episode by episode.")] = "towel",
     seed: Annotated[int | None, typer.Option(min=0, help="Seed of the first episode (default: round n's seeds "
                                              "start at 10,000 n and go on after the episodes it holds).")] = None,
     executor: Annotated[str, typer.Option(help="Chunk execution: sync (reproducible) or rtc (threaded).")] = "sync",
@@ -244,8 +246,11 @@ def collect(
                          "(the browser operator is `hgdagger serve`).")
     if executor not in ("sync", "rtc"):
         raise UsageError(f"unknown executor mode {executor!r}; use sync or rtc.")
+    from hgdagger.scene import parse_tasks
+
     path = dataset_path(dataset)
-    config = _session_scene(task, image_size, path, time_limit, cameras)
+    tasks = parse_tasks(task)
+    config = _session_scene(tasks[0], image_size, path, time_limit, cameras)
     n = _session_round(round_number, path, config)
     spec = _session_policy(policy, path)
     from hgdagger.rounds import round_checkpoint
@@ -259,7 +264,7 @@ def collect(
     with Progress(disable=as_json) as bar:
         job = bar.add_task(f"collect round {n} -> {path}", total=episodes)
         result = run(path, config, spec, n, episodes, seed, mode=executor, progress=lambda r: bar.advance(job),
-                     gate=gate, discrepancy=discrepancy)
+                     gate=gate, discrepancy=discrepancy, tasks=tasks)
 
     def render(r: dict) -> None:
         t = r["round_totals"]
@@ -337,6 +342,7 @@ def train_cmd(
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
     lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 3e-4,
     draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
+    balance_tasks: Annotated[bool, typer.Option(help=BALANCE_HELP)] = False,
     resume: Annotated[bool, typer.Option(help="Resume an interrupted run in --out.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
@@ -360,7 +366,7 @@ def train_cmd(
                   TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(), disable=as_json) as bar:
         job = bar.add_task(f"train -> {out}", total=steps, loss=float("nan"))
         result = train_on_rounds(path, chosen, out, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
-                                 parent=parent, resume=resume, draws=draws,
+                                 parent=parent, resume=resume, draws=draws, balance_tasks=balance_tasks,
                                  progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
                                            f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
@@ -380,6 +386,7 @@ def aggregate(
     intervention_weight: Annotated[float, typer.Option(help="Draw each intervention frame this many times as "
                                                        "often as a demonstration frame (IWR); 1 = plain.")] = 1.0,
     failed_weight: Annotated[float, typer.Option(help=FAILED_WEIGHT_HELP)] = 1.0,
+    balance_tasks: Annotated[bool, typer.Option(help=BALANCE_HELP)] = False,
     overwrite: Annotated[bool, typer.Option(help="Train round N's checkpoint again if it exists.")] = False,
     draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
     nproc: Annotated[int, typer.Option(min=1, help="Processes (GPUs) to train on, through torchrun.")] = 1,
@@ -416,7 +423,7 @@ def aggregate(
         job = bar.add_task(f"aggregate rounds 0..{round_number} -> {out}", total=steps, loss=float("nan"))
         result = run(path, round_number, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
                      from_scratch=from_scratch, intervention_weight=intervention_weight,
-                     failed_weight=failed_weight, overwrite=overwrite,
+                     failed_weight=failed_weight, overwrite=overwrite, balance_tasks=balance_tasks,
                      draws=draws, progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     if not first_rank:
         return
@@ -499,8 +506,8 @@ def report(
 @app.command()
 def experiment(
     rounds: Annotated[int, typer.Option(min=1, help="DAgger rounds after the demonstrations.")] = 4,
-    episodes_per_round: Annotated[int, typer.Option(min=1, help="Episodes collected per round.")] = 20,
-    demo_episodes: Annotated[int, typer.Option(min=1, help="Expert demonstrations (round 0).")] = 60,
+    episodes_per_round: Annotated[int, typer.Option(min=1, help="Episodes collected per round (per task).")] = 20,
+    demo_episodes: Annotated[int, typer.Option(min=1, help="Expert demonstrations (round 0; per task).")] = 60,
     bc_steps: Annotated[int, typer.Option(min=1, help="Training steps of round 0 (behaviour cloning).")] = 6000,
     round_steps: Annotated[int, typer.Option(min=1, help="Training steps of each later round.")] = 1500,
     rounds_from_scratch: Annotated[bool, typer.Option(help="Train every round (and BC) afresh on all its data "
@@ -508,15 +515,19 @@ def experiment(
                                                       "checkpoint for --round-steps.")] = False,
     batch_size: Annotated[int, typer.Option(min=1, help="Samples per step.")] = 8,
     draws: Annotated[int, typer.Option(min=1, help=DRAWS_HELP)] = 1,
-    eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round.")] = 20,
+    eval_episodes: Annotated[int, typer.Option(min=1, help="Held-out evaluation episodes per round (per "
+                                                "task).")] = 20,
     eval_seed: Annotated[int, typer.Option(min=0, help="First held-out evaluation seed.")] = 5000,
     intervention_weight: Annotated[float, typer.Option(help="IWR weight of intervention frames.")] = 1.0,
     failed_weight: Annotated[float, typer.Option(help=FAILED_WEIGHT_HELP)] = 1.0,
+    balance_tasks: Annotated[bool, typer.Option(help=BALANCE_HELP)] = False,
     baseline: Annotated[bool, typer.Option(help="Also train the BC baseline at equal expert frames.")] = True,
     dataset: Annotated[str, typer.Option(help="Dataset name (under datasets/) or path.")] = "experiment",
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
     time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,
     preset: Annotated[str, typer.Option(help=PRESET_HELP)] = "tiny",
+    task: Annotated[str, typer.Option(help="Task name, or several comma-separated (towel,shirt): every round "
+                                      "mixes them, seed by seed, with the episode counts per task.")] = "towel",
     gate: Annotated[str, typer.Option(help=GATE_HELP)] = "failure",
     chains: Annotated[int, typer.Option(min=1, help="Independent chains (own seeds for demonstrations, training "
                                         "and collection; the same held-out seeds), each with its BC baseline.")] = 1,
@@ -541,12 +552,15 @@ def experiment(
 ) -> None:
     """The whole loop headless: demos -> train -> per round collect (simulated operator) -> aggregate -> eval."""
     from hgdagger.experiment import ExperimentConfig, chain_config, run_chains, run_experiment
+    from hgdagger.scene import parse_tasks
 
-    cfg = ExperimentConfig(dataset=dataset_path(dataset), rounds=rounds, demo_episodes=demo_episodes,
+    cfg = ExperimentConfig(tasks=parse_tasks(task), dataset=dataset_path(dataset), rounds=rounds,
+                           demo_episodes=demo_episodes,
                            episodes_per_round=episodes_per_round, bc_steps=bc_steps, round_steps=round_steps,
                            rounds_from_scratch=rounds_from_scratch, batch_size=batch_size, draws=draws,
                            eval_episodes=eval_episodes, eval_seed=eval_seed,
                            intervention_weight=intervention_weight, failed_weight=failed_weight, baseline=baseline,
+                           balance_tasks=balance_tasks,
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
                            gate_gripper_scale=gate_gripper_scale, hands_resync=hands_resync,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from hgdagger.demos import schema_for
@@ -37,23 +38,26 @@ def simulated_operator(gate: str, config: SceneConfig, gating: GatingConfig | No
 def collect(path: Path, config: SceneConfig, policy: str, round_number: int, episodes: int,
             seed: int | None = None, gating: GatingConfig | None = None, mode: str = "sync",
             progress: Callable[[dict], None] | None = None, gate: str = "failure",
-            discrepancy: DiscrepancyConfig | None = None) -> dict:
+            discrepancy: DiscrepancyConfig | None = None, tasks: tuple[str, ...] = ()) -> dict:
     """Run `episodes` gated episodes (seeds seed, seed+1, ...) into `round_number` of the dataset at `path`;
-    by default the round's seeds go on after those of the episodes it already holds."""
+    by default the round's seeds go on after those of the episodes it already holds. Several `tasks` take
+    turns, episode by episode, from the first (default: the config's task alone)."""
     seed = next_seed(path, round_number) if seed is None else seed
     operator = simulated_operator(gate, config, gating, discrepancy)
     dataset = Dataset.open_or_create(path, schema_for(config))
     controller = load_policy(policy, config, mode)
-    scene = FoldingScene(config)
+    tasks = tasks or (config.task,)
+    session = None
+    scene = FoldingScene(replace(config, task=tasks[0]))
     try:
         recorder = Recorder(dataset, round_number, policy=controller.name)
         session = Session(scene, controller, operator, recorder, seed=seed, round_number=round_number)
         try:
-            driven = drive(session, operator, episodes, progress)
+            driven = drive(session, operator, episodes, progress, tasks)
         finally:
             session.close()
     finally:
-        scene.close()
+        (scene if session is None else session.scene).close()  # a change of task builds a new scene
     summary = intervention_summary(dataset.episode_table(round_number), config.control_hz)
     return {"dataset": str(path), "round": round_number, "policy": controller.name, "collected": episodes,
             "gate": gate, "threshold": operator.gate.threshold if gate == "discrepancy" else None,
@@ -62,15 +66,16 @@ def collect(path: Path, config: SceneConfig, policy: str, round_number: int, epi
 
 
 def drive(session: Session, operator: ScriptedOperator, episodes: int,
-          progress: Callable[[dict], None] | None = None) -> list[dict]:
-    """Run `session` until `episodes` episodes have ended, the simulated operator deciding before every step.
-    Returns, per episode, its seed, whether it folded, the operator's reason for each takeover and whether it
-    gave the episode up."""
+          progress: Callable[[dict], None] | None = None, tasks: tuple[str, ...] = ()) -> list[dict]:
+    """Run `session` until `episodes` episodes have ended, the simulated operator deciding before every step;
+    with `tasks`, episode k (the running one is 0) folds tasks[k % len(tasks)]. Returns, per episode, its
+    seed, task, whether it folded, the operator's reason for each takeover and whether it gave it up."""
     driven: list[dict] = []
     reasons: list[str] = []  # of the episode under way
-    scene = session.scene
+    if tasks:
+        session.set_task(tasks[1 % len(tasks)])  # the episode after the running one
     while len(session.results) < episodes:
-        done = len(session.results)
+        done, scene = len(session.results), session.scene
         decision = operator.decide(scene, session.last_info, session.gate)
         if decision == "take_over":
             session.take_over()
@@ -86,9 +91,11 @@ def drive(session: Session, operator: ScriptedOperator, episodes: int,
             operator.after_tick(session.last_action, gate)
         if len(session.results) > done:
             row = session.results[-1]
-            driven.append({"seed": int(row["seed"]), "success": bool(row["success"]), "takeovers": reasons,
-                           "given_up": decision == "give_up"})
+            driven.append({"seed": int(row["seed"]), "task": scene.task.name, "success": bool(row["success"]),
+                           "takeovers": reasons, "given_up": decision == "give_up"})
             reasons = []
+            if tasks:
+                session.set_task(tasks[(len(driven) + 1) % len(tasks)])
             if progress is not None:
                 progress(row)
     return driven

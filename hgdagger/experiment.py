@@ -42,7 +42,7 @@ from hgdagger.rounds import (
     report_root,
     round_checkpoint,
 )
-from hgdagger.scene import SceneConfig
+from hgdagger.scene import SceneConfig, get_task
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json, write_json
 
@@ -66,6 +66,7 @@ class ExperimentConfig:
     seed: int = 0
     intervention_weight: float = 1.0
     failed_weight: float = 1.0  # of frames of episodes that did not fold, in the chain and the baseline alike
+    balance_tasks: bool = False  # every task's frames drawn as often as another's (ChunkSampler), both alike
     baseline: bool = True
     image_size: tuple[int, int] = (240, 320)
     time_limit: float | None = None  # s per episode; None: the task's own
@@ -76,6 +77,7 @@ class ExperimentConfig:
     gate_gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (DiscrepancyConfig)
     hands_resync: float = 0.0  # m; > 0: the operator's hands resynchronise at a takeover (GatingConfig.resync)
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
+    tasks: tuple[str, ...] = ("towel",)  # several: mixed in every round, seed by seed (record_demos, collect)
     round0_from: Path | None = None  # start from this experiment's round 0 (demonstrations, checkpoint, evaluation)
 
     def __post_init__(self) -> None:
@@ -93,12 +95,17 @@ class ExperimentConfig:
                              "non-negative.")
         if self.gate not in GATES:
             raise UsageError(f"unknown gate {self.gate!r}; valid: {', '.join(GATES)}.")
-        if not 0 <= self.chain < MAX_CHAINS or max(self.demo_episodes, self.episodes_per_round) > CHAIN_SEEDS:
+        if not self.tasks or len(set(self.tasks)) != len(self.tasks):
+            raise UsageError(f"experiment: tasks {list(self.tasks)} must name at least one task, each once.")
+        for task in self.tasks:
+            get_task(task)
+        collected = self.episodes_per_round * len(self.tasks)  # a round's episodes: one seed each
+        if not 0 <= self.chain < MAX_CHAINS or max(self.demo_episodes, collected) > CHAIN_SEEDS:
             raise UsageError(f"experiment: at most {MAX_CHAINS} chains of at most {CHAIN_SEEDS} episodes a round.")
         held = self.held_out()
         planned = {"the demonstrations": range(self.demo_seed(), self.demo_seed() + self.demo_episodes)}
         planned |= {f"round {r}'s collection": range(self.collection_seed(r),
-                                                      self.collection_seed(r) + self.episodes_per_round)
+                                                      self.collection_seed(r) + collected)
                     for r in range(1, self.rounds + 1)}
         for what, seeds in planned.items():
             if max(seeds.start, held.start) < min(seeds.stop, held.stop):
@@ -185,13 +192,16 @@ def _evaluate(checkpoint: Path, cfg: ExperimentConfig, scene: SceneConfig, timed
     """Evaluate the checkpoint on the held-out seeds (timed) unless it already holds that evaluation."""
     from hgdagger.policy_controller import default_commit  # torch (seconds): imported once the input is checked
 
-    kept = load_evaluation(checkpoint, task=scene.task, seed=cfg.eval_seed, episodes=cfg.eval_episodes,
-                           image_size=[scene.image_height, scene.image_width], commit=default_commit(checkpoint),
-                           time_limit=scene.episode_task().time_limit)
+    limit = max(replace(scene, task=t).episode_task().time_limit for t in cfg.tasks)
+    kept = load_evaluation(checkpoint, task=",".join(cfg.tasks), seed=cfg.eval_seed,
+                           episodes=cfg.eval_episodes * len(cfg.tasks), image_size=[scene.image_height,
+                                                                                    scene.image_width],
+                           commit=default_commit(checkpoint), time_limit=limit)
     if kept is None:
-        say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds")
+        say(f"{checkpoint}: evaluating on {cfg.eval_episodes} held-out seeds" +
+            (f" of each of {', '.join(cfg.tasks)}" if len(cfg.tasks) > 1 else ""))
         with timed:
-            evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed)
+            evaluate_checkpoint(checkpoint, scene, cfg.eval_episodes, cfg.eval_seed, tasks=cfg.tasks)
 
 
 def _lineage_options(lineage: dict) -> dict[str, float | None]:
@@ -259,12 +269,17 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
         say(f"baseline: the chain's demonstrations copied into {bc}")
         chain = Dataset.open(cfg.dataset)
         Dataset.open_or_create(bc, chain.schema).copy_round(chain, 0)
-    seed, held = cfg.demo_seed() + Dataset.open(bc).info(0).episodes, cfg.held_out()
+    # One more expert episode at a time, the tasks taking turns, seeds going on after the demonstrations'.
+    held, n = cfg.held_out(), len(cfg.tasks)
+    done = Dataset.open(bc).info(0).episodes
+    seed = cfg.demo_seed() + done // n
     while Dataset.open(bc).info(0).frames < frames:
         seed = held.stop if seed in held else seed
-        with log.timed("bc", "collect"):  # one more expert episode (seeds continue after the demonstrations)
-            record_demos(bc, scene, 1, seed)
-        seed += 1
+        with log.timed("bc", "collect"):
+            record_demos(bc, scene, 1, seed, tasks=(cfg.tasks[done % n],))
+        done += 1
+        if done % n == 0:
+            seed += 1
     out = round_checkpoint(bc, 0)
     if finished(out):
         _say_if_trained_otherwise(out, 0, _training_options(cfg, steps), say)
@@ -277,7 +292,8 @@ def _bc_baseline(cfg: ExperimentConfig, scene: SceneConfig, frames: int, steps: 
             train_on_rounds(bc, [0], out, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
                             lr=FRESH_LR if fresh else CONTINUE_LR,
                             parent=None if fresh else round_checkpoint(cfg.dataset, 0),
-                            failed_weight=cfg.failed_weight, draws=cfg.draws, resume=interrupted(out), seed=cfg.chain)
+                            failed_weight=cfg.failed_weight, draws=cfg.draws, resume=interrupted(out), seed=cfg.chain,
+                            balance_tasks=cfg.balance_tasks)
     _evaluate(out, cfg, scene, log.timed("bc", "eval"), say)
 
 
@@ -299,7 +315,7 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
             f"demonstrations' seeds (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):
             found = calibrate_threshold(PolicyController(round_checkpoint(cfg.dataset, 0)), scene,
-                                        cfg.calibration_episodes, cfg.demo_seed(), gate)
+                                        cfg.calibration_episodes, cfg.demo_seed(), gate, tasks=cfg.tasks)
         write_json(kept, found)
     return replace(gate, threshold=found["threshold"])
 
@@ -313,7 +329,7 @@ def scene_for(cfg: ExperimentConfig) -> SceneConfig:
     except PolicyConfigError as e:
         raise UsageError(str(e)) from None
     h, w = cfg.image_size
-    return SceneConfig(image_height=h, image_width=w, time_limit=cfg.time_limit,
+    return SceneConfig(task=cfg.tasks[0], image_height=h, image_width=w, time_limit=cfg.time_limit,
                        **({"cameras": ()} if lane == "state" else {}))
 
 
@@ -347,18 +363,21 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
     elif ds is None or 0 not in ds.rounds():
         say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
         with log.timed(0, "collect"):
-            record_demos(path, scene, cfg.demo_episodes, cfg.demo_seed())
+            record_demos(path, scene, cfg.demo_episodes, cfg.demo_seed(), tasks=cfg.tasks)
     gate = None
     for r in range(cfg.rounds + 1):
         ds = Dataset.open(path)
         if r > 0 and (r not in ds.rounds() or ds.info(r).status == "open"):
-            say(f"round {r}: collecting {cfg.episodes_per_round} episodes with the round {r - 1} policy")
+            total = cfg.episodes_per_round * len(cfg.tasks)
+            say(f"round {r}: collecting {total} episodes with the round {r - 1} policy")
             done = ds.info(r).episodes if r in ds.rounds() else 0
-            if done < cfg.episodes_per_round:  # seeds from the chain's collection seed, after those already run
+            if done < total:  # seeds from the chain's collection seed, after those already run; tasks in turn
+                turn = done % len(cfg.tasks)
                 with log.timed(r, "collect"):
-                    got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, cfg.episodes_per_round - done,
+                    got = collect(path, scene, str(round_checkpoint(path, r - 1)), r, total - done,
                                   seed=cfg.collection_seed(r) + done, gate=cfg.gate, discrepancy=gate,
-                                  gating=GatingConfig(resync=cfg.hands_resync))
+                                  gating=GatingConfig(resync=cfg.hands_resync),
+                                  tasks=cfg.tasks[turn:] + cfg.tasks[:turn])
                 log.add(r, {k: got[k] for k in ("takeover_reasons", "given_up", "per_episode")})
         out, steps = round_checkpoint(path, r), cfg.steps_of(r)
         if finished(out):
@@ -372,7 +391,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
                 with log.timed(r, "train"):
                     aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
                               from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight,
-                              failed_weight=cfg.failed_weight, draws=cfg.draws, seed=cfg.chain)
+                              failed_weight=cfg.failed_weight, draws=cfg.draws, seed=cfg.chain,
+                              balance_tasks=cfg.balance_tasks)
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
         if r == 0:
             gate = _gate_threshold(cfg, scene, log, say)

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from hgdagger.rounds import baseline_dataset, load_evaluation, plain_evaluations, round_checkpoint
+from hgdagger.scene.garments import task_name
 from hgdagger.stats import sign_test, wilson_interval
 from hgdagger.store import Dataset
 from hgdagger.store.schema import read_json
@@ -68,7 +69,8 @@ def paired(before: dict, after: dict) -> dict | None:
     (evaluations older than the per-episode results lack them) and ran the same seeds."""
     if "results" not in before or "results" not in after:
         return None
-    a, b = ({r["seed"]: r["success"] for r in ev["results"]} for ev in (before, after))
+    # An episode is its task and seed (a run over several tasks runs each seed on every task).
+    a, b = ({(r.get("task"), r["seed"]): r["success"] for r in ev["results"]} for ev in (before, after))
     if a.keys() != b.keys():
         return None
     gained, lost = sum(b[s] and not a[s] for s in a), sum(a[s] and not b[s] for s in a)
@@ -111,17 +113,44 @@ def _against_round_0(path: Path, ev: dict) -> dict | None:
     return None if start is None else paired(start, ev)
 
 
+def evaluated_tasks(ev: dict | None) -> dict[str, dict]:
+    """An evaluation's autonomous figures task by task (none for one without per-task figures)."""
+    return {name: {**_autonomous_fields(t), "autonomous_progress": t["mean_progress"],
+                   "completion_time_s": t["mean_completion_time"], "eval_episodes": t["episodes"]}
+            for name, t in (ev or {}).get("tasks", {}).items()}
+
+
+def per_task(table: dict[str, np.ndarray], instructions: tuple[str, ...], ev: dict | None, fps: float) -> dict:
+    """A round's figures task by task: the intervention metrics of its episodes of each task, and the
+    autonomous figures of each task in its evaluation `ev`. Tasks are named as the task list names them (an
+    instruction reworded by an operator stands for itself)."""
+    names = [task_name(instructions[k]) if k < len(instructions) else "" for k in table["task_index"]]
+    evaluated = evaluated_tasks(ev)
+    out = {}
+    for name in dict.fromkeys([*names, *evaluated]):
+        mine = np.array([n == name for n in names], dtype=bool)
+        out[name] = intervention_summary({k: np.asarray(v)[mine] for k, v in table.items()}, fps) | \
+            evaluated.get(name, dict.fromkeys(AUTONOMOUS_FIELDS))
+    return out
+
+
+AUTONOMOUS_FIELDS = ("autonomous_success", "autonomous_folded", "autonomous_ci", "autonomous_progress",
+                     "completion_time_s", "eval_episodes")
+
+
 def round_report(path: Path, conditions: dict) -> list[dict]:
     """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint on seeds it
     did not train on (the newest under `conditions`, from `report_conditions`), and from round 1 on that
-    evaluation paired with round 0's on the same seeds (`vs_round_0`)."""
+    evaluation paired with round 0's on the same seeds (`vs_round_0`). Where the rounds hold or evaluate
+    more than one task, `tasks` holds the same figures task by task (`per_task`)."""
     ds = Dataset.open(path)
     rows = []
     for n in ds.rounds():
         info = ds.info(n)
+        table = ds.episode_table(n)
         row = {"round": n, "status": info.status, "frames": info.frames, "collected_with": info.policy,
-               **intervention_summary(ds.episode_table(n), ds.schema.fps)}
-        ckpt = round_checkpoint(path, n)
+               **intervention_summary(table, ds.schema.fps)}
+        ckpt, ev = round_checkpoint(path, n), None
         row.update(checkpoint=None, autonomous_success=None, autonomous_folded=None, autonomous_ci=None,
                    completion_time_s=None, autonomous_progress=None, eval_episodes=None, eval_seed=None,
                    eval_time_limit=None, train_steps=None, train_seconds=None, vs_round_0=None)
@@ -137,6 +166,8 @@ def round_report(path: Path, conditions: dict) -> list[dict]:
                            eval_episodes=ev["episodes"], eval_seed=ev["seed"], eval_time_limit=ev.get("time_limit"))
                 if n > 0:
                     row["vs_round_0"] = _against_round_0(path, ev)
+        tasks = per_task(table, ds.schema.tasks, ev, ds.schema.fps)
+        row["tasks"] = tasks if len(tasks) > 1 else None
         rows.append(row)
     return rows
 
@@ -157,14 +188,20 @@ def baseline_report(path: Path, conditions: dict) -> dict | None:
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
             **_autonomous_fields(ev), "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
-            "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev)}
+            "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev),
+            "tasks": evaluated_tasks(ev) if len(ev.get("tasks", {})) > 1 else None}
 
 
 def table_rows(rows: list[dict], baseline: dict | None) -> list[dict]:
-    """The report table's rows: the rounds, then the baseline (its intervention figures are none)."""
-    if baseline is None:
-        return rows
-    return [*rows, {**dict.fromkeys(rows[0]), **{k: v for k, v in baseline.items() if k in rows[0]}, "round": "BC"}]
+    """The report table's rows: the rounds, each followed by its tasks' rows where it has several ("1 towel"),
+    then the baseline (its intervention figures are none), likewise."""
+    shown = []
+    for row in [*rows, *([] if baseline is None else [
+            {**dict.fromkeys(rows[0]), **{k: v for k, v in baseline.items() if k in rows[0]}, "round": "BC"}])]:
+        shown.append(row)
+        for name, figures in (row.get("tasks") or {}).items():
+            shown.append({**dict.fromkeys(row), **figures, "round": f"{row['round']} {name}"})
+    return shown
 
 
 PLOT_SIZE = (4.8, 3.6)  # inches: every plot of a report page, drawn at one size and shown at one width
@@ -184,6 +221,15 @@ def figure():
     return fig, ax
 
 
+def _task_lines(ax, rows: list[dict], key: str) -> None:
+    """One thin line per task of `key` (a share, drawn in %) over the rows that have it for that task."""
+    names = dict.fromkeys(name for r in rows for name in (r.get("tasks") or {}))
+    for k, name in enumerate(names):
+        have = [r for r in rows if (r.get("tasks") or {}).get(name, {}).get(key) is not None]
+        ax.plot([r["round"] for r in have], [100 * r["tasks"][name][key] for r in have], ":",
+                marker="^v<>"[k % 4], linewidth=1, markersize=4, label=name)
+
+
 def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]:
     import matplotlib.pyplot as plt
 
@@ -195,6 +241,7 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     shared = [r for r in dagger if r["folded_share"] is not None]
     ax.plot([r["round"] for r in shared], [100 * r["folded_share"] for r in shared], "s--", color="#ef6c00",
             label="its frames from folded episodes")
+    _task_lines(ax, dagger, "intervention_rate")
     ax.set(xlabel="round", ylabel="%", title="human steps / all steps", ylim=(0, 100))
     ax.legend(fontsize=8)
     files["intervention"] = out / "intervention.png"
@@ -219,6 +266,7 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     progressed = [r for r in evaluated if r["autonomous_progress"] is not None]
     ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
             color="#558b2f", label="mean fold progress")
+    _task_lines(ax, evaluated, "autonomous_success")
     if baseline is not None:
         ax.axhline(100 * baseline["autonomous_success"], color="#455a64", linestyle=":",
                    label=f"BC baseline success ({baseline['frames']:,} frames)")

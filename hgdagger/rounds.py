@@ -161,7 +161,7 @@ CONTINUE_LR = 1e-4  # of a round that continues from the last one: fine-tuning a
 def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch_size: int = 8,
               lr: float | None = None, from_scratch: bool = False, intervention_weight: float = 1.0,
               failed_weight: float = 1.0, overwrite: bool = False, draws: int = 1, seed: int = 0,
-              progress=None) -> dict:
+              progress=None, balance_tasks: bool = False) -> dict:
     """Seal round `n` (and any open round before it), train on rounds 0..n (D <- D ∪ D_int) from the round n-1
     checkpoint (or a fresh `preset` with `from_scratch`, or for round 0), into `round_checkpoint(path, n)`.
     `lr` defaults to CONTINUE_LR when continuing and FRESH_LR otherwise.
@@ -170,6 +170,7 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     demonstration frame (intervention-weighted regression, as in Sirius/IWR); 1 is plain aggregation.
     `failed_weight` scales how often the frames of episodes that did not fold in the end are drawn, in every
     round (0 leaves out an operator's takeovers that did not rescue the episode); 1 is plain aggregation.
+    `balance_tasks` draws every task's frames as often as any other's (ChunkSampler).
     A run of round n that was cut short (its folder holds a periodic checkpoint) is resumed, not refused.
     """
     if intervention_weight <= 0:
@@ -196,6 +197,6 @@ def aggregate(path: Path, n: int, preset: str = "tiny", steps: int = 1000, batch
     weights = {k: 1.0 if k == 0 else intervention_weight for k in range(n + 1)}
     result = train_on_rounds(path, list(range(n + 1)), out, preset=preset, steps=steps, batch_size=batch_size,
                              lr=lr, parent=parent, weights=weights, failed_weight=failed_weight, draws=draws,
-                             resume=resume, seed=seed, progress=progress)
+                             resume=resume, seed=seed, progress=progress, balance_tasks=balance_tasks)
     return {**result, "round": n, "sealed": sealed, "parent": str(parent) if parent else None, "resumed": resume,
             "hashes": {str(k): ds.info(k).hash for k in range(n + 1)}}

@@ -63,10 +63,11 @@ def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cfg:
 def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "tiny", steps: int = 1000,
                     batch_size: int = 8, lr: float = 3e-4, parent: Path | None = None,
                     weights: dict[int, float] | None = None, failed_weight: float = 1.0, resume: bool = False,
-                    draws: int = 1, seed: int = 0, progress: Callable[[int, float], None] | None = None) -> dict:
+                    draws: int = 1, seed: int = 0, progress: Callable[[int, float], None] | None = None,
+                    balance_tasks: bool = False) -> dict:
     """Train (from `parent` if given, else a fresh preset) on `rounds`; write a checkpoint with lineage.
-    `weights` and `failed_weight` are the sampler's (ChunkSampler); `seed` draws the initial weights, the
-    samples and the flow noise (0 as before it was settable)."""
+    `weights`, `failed_weight` and `balance_tasks` are the sampler's (ChunkSampler); `seed` draws the initial
+    weights, the samples and the flow noise (0 as before it was settable)."""
     ds = Dataset.open(dataset)
     for n in rounds:
         ds.info(n)  # an unknown round is refused here; empty ones add nothing (the sampler needs some frames)
@@ -89,11 +90,12 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     check_lane(cfg, ds, dataset)
     # Under torchrun each rank draws its own samples (its shard of the stream).
     sampler = ChunkSampler(ds, rounds, cfg.horizon, weights=weights,
-                           seed=1000 * seed + int(os.environ.get("RANK", "0")), failed_weight=failed_weight)
+                           seed=1000 * seed + int(os.environ.get("RANK", "0")), failed_weight=failed_weight,
+                           balance_tasks=balance_tasks)
     lineage = {"dataset": str(dataset), "rounds": {str(n): ds.info(n).hash for n in rounds},
                "parent": str(parent) if parent else None, "preset": cfg.name, "batch_size": batch_size,
                "frames": len(sampler), "weights": weights,
-               "failed_weight": failed_weight, "seed": seed, "started": time.time()}
+               "failed_weight": failed_weight, "balance_tasks": balance_tasks, "seed": seed, "started": time.time()}
     losses = train(policy, batches(sampler, ds.schema.tasks, batch_size, cfg),
                    TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5),
                                draws=draws, seed=seed),

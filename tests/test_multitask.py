@@ -66,3 +66,30 @@ def test_two_tasks_mix_seed_by_seed_in_demos_and_come_per_task_in_eval(tmp_path)
     assert bad.returncode == 2 and "twice" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     bad = hgdagger("demos", "--task", "towel,shrit", "--dataset", "./other", cwd=tmp_path)
     assert bad.returncode == 2 and "shirt" in bad.stderr and not (tmp_path / "other").exists()
+
+
+def test_a_two_task_experiment_reports_every_figure_per_task(tmp_path):
+    r = hgdagger("experiment", "--preset", "state", "--gate", "discrepancy", "--task", "towel,shirt",
+                 "--rounds", "1", "--demo-episodes", "1", "--episodes-per-round", "1", "--bc-steps", "4",
+                 "--round-steps", "2", "--eval-episodes", "1", "--time-limit", "4", "--calibration-episodes", "2",
+                 "--dataset", "./mt", "--json", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads(r.stdout)
+    for row in result["rounds"]:
+        tasks = row["tasks"]
+        assert list(tasks) == ["towel", "shirt"]
+        assert sum(t["episodes"] for t in tasks.values()) == row["episodes"] == 2  # one episode of each a round
+        for key in ("steps", "human_steps"):
+            assert sum(t[key] for t in tasks.values()) == row[key]
+        assert all(t["eval_episodes"] == 1 for t in tasks.values()) and row["eval_episodes"] == 2
+        assert row["autonomous_progress"] == np.mean([t["autonomous_progress"] for t in tasks.values()])
+        assert all(0 <= t["intervention_rate"] <= 1 for t in tasks.values())
+    assert list(result["bc_baseline"]["tasks"]) == ["towel", "shirt"]
+    ds = Dataset.open(tmp_path / "mt")
+    shown = [ds.schema.tasks[k] for k in ds.episode_table(1)["task_index"]]
+    assert shown == [get_task("towel").instruction, get_task("shirt").instruction]
+    page = (tmp_path / result["files"]["html"]).read_text()
+    for label in ("0 towel", "1 shirt", "BC towel"):
+        assert f"<td>{label}</td>" in page
+    again = json.loads(hgdagger("report", "--dataset", "./mt", "--json", cwd=tmp_path).stdout)
+    assert again["rounds"] == result["rounds"]

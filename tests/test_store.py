@@ -160,6 +160,20 @@ def test_sampler_draws_the_frames_of_episodes_that_did_not_fold_by_their_weight(
         ChunkSampler(ds, [1], horizon=3, failed_weight=-1.0)
 
 
+def test_sampler_balances_tasks_whatever_their_frame_counts(ds):
+    # Three towel episodes of 30 frames in round 0, one shirt episode of 10 in round 1: 90 against 10 frames.
+    record(ds, 0, [[1] * 30] * 3, instructions=["towel"] * 3)
+    record(ds, 1, [[1] * 10], instructions=["shirt"])
+    shirt = ds.schema.tasks.index("shirt")
+    plain = ChunkSampler(ds, [0, 1], horizon=3, seed=0)
+    assert 0.07 < (plain.sample(4000, images=False).task == shirt).mean() < 0.13
+    balanced = ChunkSampler(ds, [0, 1], horizon=3, seed=0, balance_tasks=True)
+    assert 0.46 < (balanced.sample(4000, images=False).task == shirt).mean() < 0.54
+    # With the failed episodes left out (record(): episodes 1 of round 0 did not fold), still half each.
+    both = ChunkSampler(ds, [0, 1], horizon=3, seed=0, balance_tasks=True, failed_weight=0.0)
+    assert 0.46 < (both.sample(4000, images=False).task == shirt).mean() < 0.54
+
+
 def test_recording_does_not_stall_the_control_loop(ds):
     # Frames that take the writer long to compress (three 480x640 views of noise) handed over as fast as the
     # control thread can: it must be done long before the writer is. A recorder that wrote on the control

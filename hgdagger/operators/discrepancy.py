@@ -26,7 +26,7 @@ took over in most folds (docs/benchmarks.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -148,16 +148,18 @@ def held_max(trace: list[float], ticks: int) -> float:
 
 
 def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
-                        gate: DiscrepancyConfig | None = None) -> dict:
-    """Run `policy` alone for `episodes` episodes from `seed` with the expert in the shadow; returns the
-    threshold (the gate's quantile of each folded episode's largest discrepancy held for `persist` s, else
-    of every episode's) and what it was computed from."""
+                        gate: DiscrepancyConfig | None = None, tasks: tuple[str, ...] = ()) -> dict:
+    """Run `policy` alone for `episodes` episodes from `seed` with the expert in the shadow (several `tasks`
+    taking turns); returns the threshold (the gate's quantile of each folded episode's largest discrepancy
+    held for `persist` s, else of every episode's) and what it was computed from."""
     gate = gate or DiscrepancyConfig()
-    scene, shadow, fk = FoldingScene(config), FoldingExpert(scene_config=config), PinchPoints(config)
+    scenes = [FoldingScene(replace(config, task=t)) for t in tasks or (config.task,)]
+    shadow, fk = FoldingExpert(scene_config=config), PinchPoints(config)
     ticks = int(round(gate.persist * config.control_hz)) + 1  # the gate acts once the time above reaches persist
     folded, every, folds, count = [], [], 0, 0
     try:
         for k in range(episodes):
+            scene = scenes[k % len(scenes)]
             scene.reset(seed + k)
             policy.reset(scene)
             shadow.reset(scene)
@@ -176,7 +178,8 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
                 folded.append(peak)
                 folds += 1
     finally:
-        scene.close()
+        for scene in scenes:
+            scene.close()
     peaks = folded or every
     return {"threshold": float(np.quantile(peaks, gate.quantile)), "rule": CALIBRATION, "quantile": gate.quantile,
             "gripper_scale": gate.gripper_scale, "episodes": episodes, "folded": folds, "ticks": count,

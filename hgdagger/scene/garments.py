@@ -219,3 +219,8 @@ def parse_tasks(text: str) -> tuple[str, ...]:
     if len(set(names)) != len(names):
         raise UsageError(f"--task {text!r} names a task twice; name each at most once.")
     return names
+
+
+def task_name(instruction: str) -> str:
+    """The name of the task told `instruction`, or the instruction itself (one an operator reworded)."""
+    return next((t.name for t in TASKS.values() if t.instruction == instruction), instruction)

@@ -4,7 +4,8 @@ States, keypoints, actions, the segment end and the task of every committed fram
 in memory (a few dozen floats each); images are read from zarr on demand (IMAGE_CHUNK frames per
 decompression, in threads). Per-round weights scale how often a round's frames are drawn (e.g. to up-weight
 intervention rounds), and `failed_weight` how often those of episodes that did not fold are (0 leaves them
-out; an episode cut short by a crash counts as not folded).
+out; an episode cut short by a crash counts as not folded). With `balance_tasks`, every task's frames together
+are drawn as often as any other task's, whatever their counts (after the weights above).
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def folded_frames(reader: RoundReader) -> np.ndarray:
 
 class ChunkSampler:
     def __init__(self, dataset: Dataset, rounds: list[int], horizon: int,
-                 weights: dict[int, float] | None = None, seed: int = 0, failed_weight: float = 1.0) -> None:
+                 weights: dict[int, float] | None = None, seed: int = 0, failed_weight: float = 1.0,
+                 balance_tasks: bool = False) -> None:
         if horizon < 1:
             raise UsageError("the action horizon must be at least 1.")
         if failed_weight < 0:
@@ -82,6 +84,10 @@ class ChunkSampler:
             raise UsageError(f"rounds {rounds} hold no frames to train on; record demonstrations first.")
         self.index = np.concatenate(index)
         p = np.concatenate(probs)
+        if balance_tasks:
+            task = np.concatenate([self.task[n] for n in self.task])
+            mass = np.bincount(task, weights=p)
+            p = np.where(mass[task] > 0, p / np.maximum(mass[task], 1e-12), 0.0)
         if p.sum() <= 0:
             raise UsageError("every frame has weight zero (round weights, or only failed episodes with a failed "
                              "weight of 0); give some frames a positive weight.")
