@@ -74,7 +74,10 @@ def chains_report(path: Path, count: int | None = None) -> dict:
     rounds = []
     for n in numbers:
         rows = [next(r for r in c["rounds"] if r["round"] == n) for c in chains]
-        rounds.append({"round": n, **{key: spread([r[key] for r in rows]) for key in SPREAD}})
+        tasks = dict.fromkeys(name for r in rows for name in (r.get("tasks") or {}))
+        rounds.append({"round": n, **{key: spread([r[key] for r in rows]) for key in SPREAD},
+                       "tasks": {name: {key: spread([((r.get("tasks") or {}).get(name) or {}).get(key) for r in rows])
+                                        for key in SPREAD} for name in tasks} or None})
     last = numbers[-1] if numbers else None
     against_bc, against_0 = [], []
     for p, c in zip(paths, chains, strict=True):

@@ -70,26 +70,33 @@ def test_two_tasks_mix_seed_by_seed_in_demos_and_come_per_task_in_eval(tmp_path)
 
 def test_a_two_task_experiment_reports_every_figure_per_task(tmp_path):
     r = hgdagger("experiment", "--preset", "state", "--gate", "discrepancy", "--task", "towel,shirt",
-                 "--rounds", "1", "--demo-episodes", "1", "--episodes-per-round", "1", "--bc-steps", "4",
-                 "--round-steps", "2", "--eval-episodes", "1", "--time-limit", "4", "--calibration-episodes", "2",
-                 "--dataset", "./mt", "--json", cwd=tmp_path)
+                 "--chains", "2", "--rounds", "1", "--demo-episodes", "1", "--episodes-per-round", "1",
+                 "--bc-steps", "4", "--round-steps", "2", "--eval-episodes", "1", "--time-limit", "4",
+                 "--calibration-episodes", "2", "--dataset", "./mt", "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     result = json.loads(r.stdout)
-    for row in result["rounds"]:
-        tasks = row["tasks"]
-        assert list(tasks) == ["towel", "shirt"]
-        assert sum(t["episodes"] for t in tasks.values()) == row["episodes"] == 2  # one episode of each a round
-        for key in ("steps", "human_steps"):
-            assert sum(t[key] for t in tasks.values()) == row[key]
-        assert all(t["eval_episodes"] == 1 for t in tasks.values()) and row["eval_episodes"] == 2
-        assert row["autonomous_progress"] == np.mean([t["autonomous_progress"] for t in tasks.values()])
-        assert all(0 <= t["intervention_rate"] <= 1 for t in tasks.values())
-    assert list(result["bc_baseline"]["tasks"]) == ["towel", "shirt"]
-    ds = Dataset.open(tmp_path / "mt")
+    for chain in result["chains"]:
+        for row in chain["rounds"]:
+            tasks = row["tasks"]
+            assert list(tasks) == ["towel", "shirt"]
+            assert sum(t["episodes"] for t in tasks.values()) == row["episodes"] == 2  # one of each a round
+            for key in ("steps", "human_steps"):
+                assert sum(t[key] for t in tasks.values()) == row[key]
+            assert all(t["eval_episodes"] == 1 for t in tasks.values()) and row["eval_episodes"] == 2
+            assert row["autonomous_progress"] == np.mean([t["autonomous_progress"] for t in tasks.values()])
+            assert all(0 <= t["intervention_rate"] <= 1 for t in tasks.values())
+        assert list(chain["bc_baseline"]["tasks"]) == ["towel", "shirt"]
+    for row in result["rounds"]:  # across chains, task by task
+        for name in ("towel", "shirt"):
+            per_chain = [next(r for r in c["rounds"] if r["round"] == row["round"])["tasks"][name]
+                         for c in result["chains"]]
+            success = row["tasks"][name]["autonomous_success"]
+            assert success["chains"] == [t["autonomous_success"] for t in per_chain]
+    ds = Dataset.open(tmp_path / "mt-chain1")
     shown = [ds.schema.tasks[k] for k in ds.episode_table(1)["task_index"]]
     assert shown == [get_task("towel").instruction, get_task("shirt").instruction]
-    page = (tmp_path / result["files"]["html"]).read_text()
+    page = (tmp_path / "reports" / "mt-chain0" / "report.html").read_text()
     for label in ("0 towel", "1 shirt", "BC towel"):
         assert f"<td>{label}</td>" in page
-    again = json.loads(hgdagger("report", "--dataset", "./mt", "--json", cwd=tmp_path).stdout)
-    assert again["rounds"] == result["rounds"]
+    again = json.loads(hgdagger("report", "--dataset", "./mt-chain0", "--json", cwd=tmp_path).stdout)
+    assert again["rounds"] == result["chains"][0]["rounds"]
