@@ -361,7 +361,8 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
         _copy_round_0(cfg, log, say)
         _check_held_out(cfg)
     elif ds is None or 0 not in ds.rounds():
-        say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}")
+        say(f"round 0: {cfg.demo_episodes} expert demonstrations into {path}" +
+            (f" for each of {', '.join(cfg.tasks)}" if len(cfg.tasks) > 1 else ""))
         with log.timed(0, "collect"):
             record_demos(path, scene, cfg.demo_episodes, cfg.demo_seed(), tasks=cfg.tasks)
     gate = None
