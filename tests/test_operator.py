@@ -51,7 +51,8 @@ def test_the_operator_gives_up_a_fold_dragged_past_saving(scene):
     session = Session(scene, Overshoot(), operator, seed=904)
     driven = drive(session, operator, episodes=1)
     row = session.results[0]
-    assert driven == [{"seed": 904, "success": False, "takeovers": [], "given_up": True}] and row["human_steps"] == 0
+    assert driven == [{"seed": 904, "task": "towel", "success": False, "takeovers": [], "given_up": True}]
+    assert row["human_steps"] == 0
     assert "marked failed" in session.last_episode and operator.reason == "fold lost"
     # Given up well before the time limit, after the anchors had lain past the task's drift limit lost_time s.
     assert row["steps"] < 0.75 * scene.task.time_limit * CONFIG.control_hz
