@@ -122,8 +122,7 @@ def evaluate(
             scene.close()
     limits = {t: scene.task.time_limit for t, scene in scenes.items()}
     per_task = {t: _figures([r for r in results if r.task == t], limit) for t, limit in limits.items()}
-    return EvalSummary(**_figures(results, max(limits.values())) | {"episodes": len(results)},
-                       results=tuple(results), tasks=per_task)
+    return EvalSummary(**_figures(results, max(limits.values())), results=tuple(results), tasks=per_task)
 
 
 def evaluation_record(policy: str, config: SceneConfig, seed: int, perturb: float, summary: EvalSummary,

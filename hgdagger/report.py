@@ -69,8 +69,10 @@ def paired(before: dict, after: dict) -> dict | None:
     (evaluations older than the per-episode results lack them) and ran the same seeds."""
     if "results" not in before or "results" not in after:
         return None
-    # An episode is its task and seed (a run over several tasks runs each seed on every task).
-    a, b = ({(r.get("task"), r["seed"]): r["success"] for r in ev["results"]} for ev in (before, after))
+    # An episode is its task and seed (a run over several tasks runs each seed on every task; an episode
+    # recorded before episodes named their task was of its evaluation's one task).
+    a, b = ({(r.get("task", ev.get("task")), r["seed"]): r["success"] for r in ev["results"]}
+            for ev in (before, after))
     if a.keys() != b.keys():
         return None
     gained, lost = sum(b[s] and not a[s] for s in a), sum(a[s] and not b[s] for s in a)
