@@ -223,13 +223,13 @@ def figure():
     return fig, ax
 
 
-def _task_lines(ax, rows: list[dict], key: str) -> None:
-    """One thin line per task of `key` (a share, drawn in %) over the rows that have it for that task."""
+def _task_lines(ax, rows: list[dict], key: str, what: str) -> None:
+    """One thin line per task of `key` (a share, drawn in %, labelled `what`) over the rows that have it."""
     names = dict.fromkeys(name for r in rows for name in (r.get("tasks") or {}))
     for k, name in enumerate(names):
         have = [r for r in rows if (r.get("tasks") or {}).get(name, {}).get(key) is not None]
         ax.plot([r["round"] for r in have], [100 * r["tasks"][name][key] for r in have], ":",
-                marker="^v<>"[k % 4], linewidth=1, markersize=4, label=name)
+                marker="^v<>"[k % 4], linewidth=1, markersize=4, label=f"{name}: {what}")
 
 
 def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]:
@@ -243,7 +243,7 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     shared = [r for r in dagger if r["folded_share"] is not None]
     ax.plot([r["round"] for r in shared], [100 * r["folded_share"] for r in shared], "s--", color="#ef6c00",
             label="its frames from folded episodes")
-    _task_lines(ax, dagger, "intervention_rate")
+    _task_lines(ax, dagger, "intervention_rate", "intervention rate")
     ax.set(xlabel="round", ylabel="%", title="human steps / all steps", ylim=(0, 100))
     ax.legend(fontsize=8)
     files["intervention"] = out / "intervention.png"
@@ -268,7 +268,7 @@ def _plot(rows: list[dict], out: Path, baseline: dict | None) -> dict[str, Path]
     progressed = [r for r in evaluated if r["autonomous_progress"] is not None]
     ax.plot([r["round"] for r in progressed], [100 * r["autonomous_progress"] for r in progressed], "s--",
             color="#558b2f", label="mean fold progress")
-    _task_lines(ax, evaluated, "autonomous_success")
+    _task_lines(ax, evaluated, "autonomous_success", "success")
     if baseline is not None:
         ax.axhline(100 * baseline["autonomous_success"], color="#455a64", linestyle=":",
                    label=f"BC baseline success ({baseline['frames']:,} frames)")
