@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import replace
+from itertools import product
 from pathlib import Path
 
 from hgdagger.experts import FoldingExpert
-from hgdagger.scene import STATE_NAMES, FoldingScene, SceneConfig
+from hgdagger.scene import STATE_NAMES, SceneConfig, task_scenes
 from hgdagger.store import Dataset, Recorder, Schema
 from hgdagger.store.rerun_log import EpisodeRerun
 
@@ -27,13 +27,13 @@ def record_demos(path: Path, config: SceneConfig, episodes: int, seed: int, roun
     """Record `episodes` expert episodes (seeds seed, seed+1, ...) of each of `tasks` (default: the config's
     task) into round `round_number` of `path`, the tasks mixed seed by seed; with `rerun`, also one .rrd per
     episode in that folder."""
-    scenes = [FoldingScene(replace(config, task=t)) for t in tasks or (config.task,)]
+    scenes = task_scenes(config, tasks)
     dataset = Dataset.open_or_create(path, schema_for(config))
     expert = FoldingExpert(scene_config=config)
     rows = []
     try:
         with Recorder(dataset, round_number, policy="expert") as rec:
-            for i, scene in ((i, scene) for i in range(episodes) for scene in scenes):
+            for i, scene in product(range(episodes), scenes):
                 scene.reset(seed + i)
                 expert.reset(scene)
                 index = rec.begin_episode(seed + i, scene.task.instruction)

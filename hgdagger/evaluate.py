@@ -18,7 +18,7 @@ import numpy as np
 
 from hgdagger.experts.random_motion import RandomMotion
 from hgdagger.scene.config import SceneConfig
-from hgdagger.scene.sim import FoldingScene
+from hgdagger.scene.sim import FoldingScene, task_scenes
 
 
 class Controller(Protocol):
@@ -106,8 +106,7 @@ def evaluate(
 ) -> EvalSummary:
     """Run `episodes` episodes with seeds seed, seed+1, ... on each of `tasks` (default: the config's task),
     seed by seed; `progress` is called after each episode."""
-    tasks = tasks or (config.task,)
-    scenes = {t: FoldingScene(replace(config, task=t)) for t in tasks}
+    scenes = {scene.task.name: scene for scene in task_scenes(config, tasks)}
     controller = make_controller()
     results = []
     try:

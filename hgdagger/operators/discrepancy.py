@@ -26,7 +26,7 @@ took over in most folds (docs/benchmarks.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,7 +36,7 @@ from hgdagger.kinematics import PinchPoints
 from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.observation import GRIPPER_INDEX
-from hgdagger.scene.sim import FoldingScene, StepInfo
+from hgdagger.scene.sim import FoldingScene, StepInfo, task_scenes
 
 GATES = ("failure", "discrepancy")
 
@@ -153,7 +153,7 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
     taking turns); returns the threshold (the gate's quantile of each folded episode's largest discrepancy
     held for `persist` s, else of every episode's) and what it was computed from."""
     gate = gate or DiscrepancyConfig()
-    scenes = [FoldingScene(replace(config, task=t)) for t in tasks or (config.task,)]
+    scenes = task_scenes(config, tasks)
     shadow, fk = FoldingExpert(scene_config=config), PinchPoints(config)
     ticks = int(round(gate.persist * config.control_hz)) + 1  # the gate acts once the time above reaches persist
     folded, every, folds, count = [], [], 0, 0

@@ -7,7 +7,7 @@ episode on success, on the time limit or when the simulation blows up (never rai
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
@@ -264,3 +264,8 @@ class FoldingScene:
                 c.cameras.close()
         self._compiled.clear()
         self._c = None
+
+
+def task_scenes(config: SceneConfig, tasks: tuple[str, ...] = ()) -> list[FoldingScene]:
+    """One scene per task of `tasks` (default: the config's own), in that order, the config otherwise alike."""
+    return [FoldingScene(replace(config, task=t)) for t in tasks or (config.task,)]

@@ -87,7 +87,7 @@ class ChunkSampler:
         if balance_tasks:
             task = np.concatenate([self.task[n] for n in self.task])
             mass = np.bincount(task, weights=p)
-            p = np.where(mass[task] > 0, p / np.maximum(mass[task], 1e-12), 0.0)
+            p = p / np.maximum(mass[task], 1e-12)  # a task of no weight stays at none
         if p.sum() <= 0:
             raise UsageError("every frame has weight zero (round weights, or only failed episodes with a failed "
                              "weight of 0); give some frames a positive weight.")
