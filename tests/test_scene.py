@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 from hgdagger.errors import UsageError
+from hgdagger.experts.folding import FoldingExpert
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene import STATE_DIM, FoldingScene, SceneConfig
 from hgdagger.scene.metrics import on_table
+from hgdagger.scene.mjcf import ARMS
 
 
 def test_reset_is_deterministic_per_seed(scene):
@@ -89,6 +91,36 @@ def test_blow_up_ends_the_episode_as_failed_without_raising(scene):
     info = scene.step(scene.qpos())
     assert info.done and info.failure == "simulation became unstable"
     assert not info.outcome.success
+
+
+def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up():
+    """Pants, seed 5008: with the shoulders and elbows undamped (as gym-aloha ships them), the right arm
+    carrying a stacked pinch starts a shoulder-elbow oscillation at 9.6 s that blows the simulation up by
+    9.8 s. The same state, with the scene's damping restored there, goes on for a second unharmed."""
+    config = SceneConfig(task="pants", cameras=())
+    runs = {}
+    for restore in (False, True):
+        scene = FoldingScene(config)
+        scene.reset(5008)
+        m = scene.model
+        dofs = [m.jnt_dofadr[m.joint(f"vx300s_{arm}/{j}").id] for arm in ARMS for j in ("shoulder", "elbow")]
+        damping = m.dof_damping[dofs].copy()
+        assert np.all(damping > 0)
+        m.dof_damping[dofs] = 0.0
+        expert = FoldingExpert(scene_config=config)
+        expert.reset(scene)
+        while scene.t < 9.6 - 1e-9 and not scene.blown_up:
+            scene.step(expert.action(scene))
+        assert not scene.blown_up
+        if restore:
+            m.dof_damping[dofs] = damping
+        while scene.t < 10.6 - 1e-9 and not scene.blown_up:
+            scene.step(expert.action(scene))
+        runs[restore] = scene.blown_up
+        scene.close()
+    if not runs[False]:
+        pytest.skip("this machine's arithmetic did not reach the undamped blow-up of seed 5008")
+    assert runs == {False: True, True: False}
 
 
 def test_nan_action_is_refused(scene):

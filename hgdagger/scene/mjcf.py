@@ -35,6 +35,11 @@ CLOTH_RADIUS = 0.005  # m, vertex contact radius
 # Actuator gains as gym-aloha ships them for joint-position control.
 _GAINS = {"waist": 800, "shoulder": 1600, "elbow": 800, "forearm_roll": 10, "wrist_angle": 50, "wrist_rotate": 20}
 _FORCES = {"waist": 150, "shoulder": 300, "elbow": 100, "forearm_roll": 100}
+# N m s/rad on the two big joints, which gym-aloha ships undamped; implicitfast integrates it implicitly. At the
+# 10 ms step, an arm carrying a stacked pinch of cloth could start a shoulder-elbow oscillation that flips sign
+# every step and blows the simulation up (3 in 50 shirt or pants episodes). 0.5 stopped each one seen, from
+# the state it began in; 1.0 leaves a towel policy's success as it was (docs/scene.md).
+_DAMPING = {"shoulder": 1.0, "elbow": 1.0}
 
 
 def aloha_assets() -> Path:
@@ -57,6 +62,10 @@ def _arm_body(side: str) -> ET.Element:
                   xyaxes="0 -1 0 0.707 0 0.707")
     ET.SubElement(gripper, "site", name=f"{side}_pinch", pos=" ".join(map(str, PINCH_OFFSET)), size="0.004",
                   rgba="1 0.8 0 0", group="4")
+    for joint in body.iter("joint"):
+        short = joint.get("name", "").rsplit("/", 1)[-1]
+        if short in _DAMPING:
+            joint.set("damping", str(_DAMPING[short]))
     for parent in body.iter("body"):
         for geom in list(parent.findall("geom")):
             if geom.get("type") != "mesh":
