@@ -50,6 +50,9 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
         "rescued": float(np.mean(np.asarray(table["success"])[gated & (takeovers > 0)]))
         if (gated & (takeovers > 0)).any() else None,
         "success_rate": float(np.mean(table["success"])) if n else None,
+        # of the takeovers, the share the operator handed back before the episode ended (the rest it kept)
+        "handed_back": float(np.asarray(table["handed_back"])[taken].sum() / takeovers[taken].sum())
+        if "handed_back" in table and taken.any() else None,
         # of the operator's frames (demonstrations aside), the share from episodes that folded in the end:
         # corrections that led somewhere, rather than recoveries of a fold that was lost anyway
         "folded_share": float(human[gated & folded].sum() / human[gated].sum()) if human[gated].sum() else None,
@@ -285,6 +288,7 @@ SUCCESS_FORMAT = "{:.0%} ({autonomous_folded}/{eval_episodes})"  # a success alo
 COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", "frames", "{}"),
            ("intervention_rate", "intervention rate", "{:.1%}"), ("takeovers_per_episode", "takeovers/ep", "{:.2f}"),
            ("episodes_with_takeover", "eps w/ takeover", "{:.0%}"), ("rescued", "rescued", "{:.0%}"),
+           ("handed_back", "handed back", "{:.0%}"),
            ("folded_share", "human frames folded", "{:.0%}"),
            ("mean_time_to_first_takeover_s", "first takeover (s)", "{:.1f}"),
            ("autonomous_success", "autonomous success", SUCCESS_FORMAT),

@@ -14,6 +14,7 @@ from hgdagger.errors import UsageError
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.operators import GatingConfig, ScriptedOperator, TeleopOperator
 from hgdagger.policy_controller import PolicyController
+from hgdagger.report import intervention_summary
 from hgdagger.scene import FoldingScene, SceneConfig, get_task
 from hgdagger.scene.observation import JOINT_INDEX
 from hgdagger.session import Session
@@ -58,6 +59,9 @@ def test_only_gated_steps_are_recorded_exactly(scene, tmp_path):
     assert list(table["steps"]) == [24, 16]  # the reset ended the first episode; close logged the second
     assert list(table["human_steps"]) == [11, 3] and list(table["takeovers"]) == [2, 1]
     assert list(table["first_takeover_step"]) == [5, 6]
+    # Released at ticks 12 and 33; the takeover at 20 was still held when the reset ended its episode.
+    assert list(table["handed_back"]) == [1, 1]
+    assert intervention_summary(table)["handed_back"] == pytest.approx(2 / 3)
     reader = dataset.reader(1)
     segments = reader.segments()
     assert [tuple(s[:3]) for s in segments] == [(0, 5, 7), (0, 20, 4), (1, 6, 3)]

@@ -198,7 +198,17 @@ class Dataset:
         write_json(self.path / "manifest.json", self.manifest)
 
     def episode_table(self, n: int) -> dict[str, np.ndarray]:
-        return self.reader(n).episodes()
+        """Round n's episode log (EPISODE_FIELDS), with `handed_back`: per episode, how many of the operator's
+        segments ended before the episode did (control given back to the policy, not kept to the end)."""
+        reader = self.reader(n)
+        table, segments = reader.episodes(), reader.segments()
+        steps = np.asarray(table["steps"])
+        episode = segments[:, 0].astype(int)
+        known = episode < len(steps)  # an episode cut short has segments but no row yet
+        ends = segments[known, 1] + segments[known, 2]
+        released = episode[known][ends < steps[episode[known]]]
+        table["handed_back"] = np.bincount(released, minlength=len(steps))[:len(steps)]
+        return table
 
 
 __all__ = ["Dataset", "RoundInfo", "EPISODE_FIELDS", "round_name"]
