@@ -75,6 +75,7 @@ class ExperimentConfig:
     calibration_episodes: int = 10  # the discrepancy gate's round-0 rollouts that set its threshold
     gate_quantile: float = 0.95  # the threshold is this quantile of round 0's discrepancy on its own folds
     gate_gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (DiscrepancyConfig)
+    gate_release_holding: bool = False  # the discrepancy gate hands back mid-carry too (DiscrepancyConfig)
     hands_resync: float = 0.0  # m; > 0: the operator's hands resynchronise at a takeover (GatingConfig.resync)
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
     tasks: tuple[str, ...] = ("towel",)  # several: mixed in every round, seed by seed (record_demos, collect)
@@ -306,7 +307,8 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     from hgdagger.policy_controller import PolicyController
 
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
-    gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale)
+    gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale,
+                             release_holding=cfg.gate_release_holding)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
     if (found.get("rule"), found.get("quantile"), found.get("gripper_scale")) != \

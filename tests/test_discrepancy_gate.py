@@ -73,7 +73,15 @@ def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_p
     assert operator.last == 0.0
     # A policy that drifts for a second, then plans as the expert does: taken over, and handed back once its
     # plans agree with the operator's, with both grippers empty.
-    operator = simulated_operator("discrepancy", CONFIG, discrepancy=DiscrepancyConfig(threshold=0.03))
+    releases, folded = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03))
+    assert releases and all(held == [None, None] for _, _, held in releases)
+    assert releases[0][0] == "policy agrees" and folded
+
+
+def releases_of_a_recovering_policy(scene, gate: DiscrepancyConfig) -> tuple[list, bool]:
+    """A policy that drifts for a second, then plans as the expert does, under the discrepancy gate: each
+    hand-back's reason, time and what the grippers held then, and whether the episode folded."""
+    operator = simulated_operator("discrepancy", CONFIG, discrepancy=gate)
     session = Session(scene, Drifting(until=1.4), operator, seed=3)
     releases = []
     while not session.results:
@@ -81,13 +89,19 @@ def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_p
         if decision == "take_over":
             session.take_over()
         elif decision == "release":
-            releases.append((operator.reason, [scene.held(a) for a in ("left", "right")]))
+            releases.append((operator.reason, scene.t, [scene.held(a) for a in ("left", "right")]))
             session.release()
         operator.before_tick(scene, session.gate, session.policy)
         session.tick()
         operator.after_tick(session.last_action, session.gate)
-    assert releases and all(held == [None, None] for _, held in releases)
-    assert releases[0][0] == "policy agrees" and session.results[0]["success"]
+    return releases, session.results[0]["success"]
+
+
+def test_with_release_holding_an_agreeing_policy_is_handed_back_mid_fold(scene):
+    at_rest, _ = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03))
+    anywhere, folded = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03, release_holding=True))
+    assert anywhere[0][0] == "policy agrees" and anywhere[0][1] < at_rest[0][1]
+    assert anywhere[0][2] != [None, None] and folded
 
 
 def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():

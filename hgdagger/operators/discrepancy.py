@@ -13,7 +13,9 @@ points they command (forward kinematics) plus `gripper_scale` times the differen
   and the operator hands back at a rest point (no gripper holding) after `min_control` s once a whole such
   window of the policy's proposals stayed within `release_ratio` x threshold of the operator's own commands
   (hysteresis, as LazyDAgger hands back below a quarter of its takeover threshold); after `max_control` s at
-  the next rest point in any case.
+  the next rest point in any case. With `release_holding`, a policy that agrees is handed back mid-grasp or
+  mid-carry too: a one-stage fold has no rest point between the grasp and the end, so an operator who waits
+  for one keeps nearly every takeover to the end of the episode (docs/benchmarks.md).
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from the demonstrations' seeds, and each episode's largest discrepancy held for `persist` s (what the
@@ -50,6 +52,7 @@ class DiscrepancyConfig:
     release_ratio: float = 0.25
     gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
     quantile: float = 0.95
+    release_holding: bool = False  # hand back once the policy agrees even with a gripper holding (LazyDAgger's rule)
 
     def __post_init__(self) -> None:
         if min(self.threshold, self.persist, self.gripper_scale) <= 0:
@@ -129,11 +132,10 @@ class DiscrepancyOperator(ScriptedOperator):
 
     def _release_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
         cfg, in_control = self.config, scene.t - self._control_since
-        if not self.hands_free(scene):
-            return None
-        if in_control >= cfg.min_control - 1e-9 and self._agreed:
+        at_rest = self.hands_free(scene)
+        if in_control >= cfg.min_control - 1e-9 and self._agreed and (at_rest or self.gate.release_holding):
             return "policy agrees"
-        return "time in control" if in_control >= cfg.max_control - 1e-9 else None
+        return "time in control" if at_rest and in_control >= cfg.max_control - 1e-9 else None
 
 
 CALIBRATION = "episode max held"  # the rule calibrate_threshold follows (a kept calibration names its rule)
