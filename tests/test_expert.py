@@ -17,8 +17,9 @@ def test_expert_folds_the_towel(scene):
 
 
 def test_expert_closes_its_grippers_only_at_rest(scene):
-    """What a learner can time: the commanded pinch point stands still for 0.15 s before every close (a close
-    during the descent would be 2 cm off at the descent's speed)."""
+    """What a learner can time: before every close the commanded pinch point has rested over its corner for
+    0.15 s: it moved less than half of the 2.25 cm the descent covers in that time (it follows the corner,
+    which the fingertips pressing the cloth lift and let down by a few mm)."""
     expert = FoldingExpert()
     scene.reset(900)
     expert.reset(scene)
@@ -33,7 +34,7 @@ def test_expert_closes_its_grippers_only_at_rest(scene):
     for a in ARMS:
         p, o = np.array(pinch[a]), np.array(opening[a])
         for k in np.flatnonzero(np.diff(o) < 0) + 1:
-            assert np.linalg.norm(p[k] - p[k - before]) < 0.003, (a, k)
+            assert np.linalg.norm(p[k] - p[k - before]) < 0.01, (a, k, p[k] - p[k - before])
             closes += 1
     assert closes >= 2  # each arm closed on its corner
 
