@@ -19,8 +19,8 @@ from hgdagger.rounds import baseline_dataset, load_evaluation, report_root, roun
 from hgdagger.stats import sign_test
 from hgdagger.store.schema import read_json, write_json
 
-SPREAD = ("intervention_rate", "autonomous_success", "takeovers_per_episode", "rescued", "folded_share",
-          "mean_time_to_first_takeover_s")
+SPREAD = ("intervention_rate", "autonomous_success", "takeovers_per_episode", "rescued", "handed_back",
+          "folded_share", "mean_time_to_first_takeover_s")
 
 
 def chain_path(path: Path, k: int) -> Path:
