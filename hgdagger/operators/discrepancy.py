@@ -16,7 +16,8 @@ points they command (forward kinematics) plus `gripper_scale` times the differen
   the next rest point in any case. With `release_holding`, a policy that agrees is handed back mid-grasp or
   mid-carry too (a one-stage fold has no rest point between the grasp and the end, so an operator who waits
   for one keeps nearly every takeover to the end). Measured, that doubled the hand-backs but left the
-  intervention rate as it was, and no round folded better (docs/benchmarks.md): it is off by default.
+  intervention rate as it was, and no round folded significantly better (docs/benchmarks.md): it is off by
+  default.
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from the demonstrations' seeds, and each episode's largest discrepancy held for `persist` s (what the
