@@ -52,7 +52,7 @@ def intervention_summary(table: dict[str, np.ndarray], fps: float = 50.0) -> dic
         "success_rate": float(np.mean(table["success"])) if n else None,
         # of the takeovers, the share the operator handed back before the episode ended (the rest it kept)
         "handed_back": float(np.asarray(table["handed_back"])[taken].sum() / takeovers[taken].sum())
-        if "handed_back" in table and taken.any() else None,
+        if taken.any() else None,
         # of the operator's frames (demonstrations aside), the share from episodes that folded in the end:
         # corrections that led somewhere, rather than recoveries of a fold that was lost anyway
         "folded_share": float(human[gated & folded].sum() / human[gated].sum()) if human[gated].sum() else None,

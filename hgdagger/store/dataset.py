@@ -203,11 +203,10 @@ class Dataset:
         reader = self.reader(n)
         table, segments = reader.episodes(), reader.segments()
         steps = np.asarray(table["steps"])
-        episode = segments[:, 0].astype(int)
-        known = episode < len(steps)  # an episode cut short has segments but no row yet
-        ends = segments[known, 1] + segments[known, 2]
-        released = episode[known][ends < steps[episode[known]]]
-        table["handed_back"] = np.bincount(released, minlength=len(steps))[:len(steps)]
+        segments = segments[segments[:, 0] < len(steps)]  # an episode cut short has segments but no row yet
+        episode = segments[:, 0]
+        released = episode[segments[:, 1] + segments[:, 2] < steps[episode]]
+        table["handed_back"] = np.bincount(released, minlength=len(steps))
         return table
 
 
