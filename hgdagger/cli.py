@@ -28,6 +28,8 @@ GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of fa
              "the policy's commanded motion departs from the expert's).")
 RELEASE_HOLDING_HELP = ("The discrepancy gate hands back as soon as the policy agrees, even mid-grasp or mid-carry "
                         "(default: only at a rest point, no gripper holding).")
+GATE_NEAR_HELP = ("m; > 0: the discrepancy gate weighs an arm's departure by how close the expert's arm is to "
+                  "what it heads for (in full at the corner it grasps or lays, less in free space); 0: off.")
 PRESET_HELP = ("Policy preset: 'tiny' (the image lane), 'state' (the low-dimensional lane; renders no camera) or "
                "'state-wide' (that lane at the tiny width).")
 BALANCE_HELP = "Draw every task's frames together as often as any other task's, whatever their counts."
@@ -235,6 +237,8 @@ def collect(
     threshold: Annotated[float | None, typer.Option(help="The discrepancy gate's threshold, m (default: the "
                                                     "calibration beside round 0's checkpoint, else 0.05).")] = None,
     gate_release_holding: Annotated[bool, typer.Option(help=RELEASE_HOLDING_HELP)] = False,
+    gate_near: Annotated[float | None, typer.Option(help=GATE_NEAR_HELP + " Default: the calibration's, else 0.")]
+    = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The gated session without a browser: the simulated operator takes over when the policy goes wrong."""
@@ -259,10 +263,11 @@ def collect(
     from hgdagger.rounds import round_checkpoint
 
     calibration = round_checkpoint(path, 0) / "gate.json"
-    if threshold is None and calibration.exists():
-        threshold = float(json.loads(calibration.read_text())["threshold"])
-    discrepancy = DiscrepancyConfig(**({} if threshold is None else {"threshold": threshold}),
-                                    release_holding=gate_release_holding)
+    found = json.loads(calibration.read_text()) if calibration.exists() else {}
+    # The threshold was measured with the calibration's weighting: the two go together unless both are given.
+    threshold = float(found.get("threshold", DiscrepancyConfig.threshold)) if threshold is None else threshold
+    near = float(found.get("near", 0.0)) if gate_near is None else gate_near
+    discrepancy = DiscrepancyConfig(threshold=threshold, near=near, release_holding=gate_release_holding)
     from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
 
     with Progress(disable=as_json) as bar:
@@ -547,6 +552,7 @@ def experiment(
                                                 "the joint targets last sent, an arm whose watched command ran "
                                                 "further than this starting afresh (0: off).")] = 0.0,
     gate_release_holding: Annotated[bool, typer.Option(help=RELEASE_HOLDING_HELP)] = False,
+    gate_near: Annotated[float, typer.Option(help=GATE_NEAR_HELP)] = 0.0,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
                                               "run side by side; `hgdagger report` joins them).")] = None,
     round0_from: Annotated[str | None, typer.Option(help="Start from another experiment's round 0 (its "
@@ -569,7 +575,7 @@ def experiment(
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
                            gate_gripper_scale=gate_gripper_scale, hands_resync=hands_resync,
-                           gate_release_holding=gate_release_holding,
+                           gate_release_holding=gate_release_holding, gate_near=gate_near,
                            round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds

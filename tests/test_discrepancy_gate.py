@@ -44,8 +44,19 @@ def scene():
     s.close()
 
 
-def first_takeover(scene, policy, gate: str, threshold: float = 0.03) -> tuple[float, str]:
-    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold))
+class Detour(Drifting):
+    """The expert, with its left waist turned 0.15 rad off from 0.3 s to 0.9 s: a detour of about 6 cm in the
+    swing out from home, after which it heads for the corner as the expert does."""
+
+    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
+        action = self.expert.action(scene)
+        action[0] += 0.15 if 0.3 <= scene.t < 0.9 else 0.0
+        return action
+
+
+def first_takeover(scene, policy, gate: str, threshold: float = 0.03, near: float = 0.0) -> tuple[float | None, str]:
+    """When and why the gate first takes over (None: never, to the episode's end)."""
+    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold, near=near))
     session = Session(scene, policy, operator, seed=3)
     while not session.gate and not session.results:
         decision = operator.decide(scene, session.last_info, session.gate)
@@ -54,7 +65,7 @@ def first_takeover(scene, policy, gate: str, threshold: float = 0.03) -> tuple[f
         operator.before_tick(scene, session.gate, session.policy)
         session.tick()
         operator.after_tick(session.last_action, session.gate)
-    raise AssertionError(f"the {gate} gate never took over")
+    return None, ""
 
 
 def test_the_discrepancy_gate_steps_in_on_a_drifting_policy_before_the_failure_rules(scene):
@@ -63,6 +74,15 @@ def test_the_discrepancy_gate_steps_in_on_a_drifting_policy_before_the_failure_r
     assert reason == "discrepancy" and backstop != "discrepancy"
     # 3 cm of departure held for 0.2 s: within about a second of the drift's start, long before a failure shows.
     assert 0.4 < early < 1.6 and late > early + 1.0, (early, late, backstop)
+
+
+def test_weighed_by_the_nearness_of_the_aim_a_detour_through_free_space_passes_and_a_drift_does_not(scene):
+    # Unweighted, 6 cm off the expert's path in the swing out is a takeover; a person sees the arm still
+    # heading for its corner. A drift that carries the arm ever further off is stepped in on either way.
+    assert first_takeover(scene, Detour(), "discrepancy")[0] < 0.9
+    assert first_takeover(scene, Detour(), "discrepancy", near=0.05) == (None, "")
+    at, reason = first_takeover(scene, Drifting(), "discrepancy", near=0.05)
+    assert reason == "discrepancy" and at < 3.0
 
 
 def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):
@@ -111,11 +131,19 @@ def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():
     moved[0] += 0.1  # the left waist turns: its pinch point swings by about r * 0.1 rad
     radius = np.linalg.norm(fk(HOME)["left"][:2] - np.array([-0.469, 0.5]))
     assert discrepancy(fk, HOME, moved, 0.1) == pytest.approx(2 * radius * np.sin(0.05), rel=1e-3)
+    # Weighed by nearness: in full with each arm's aim where the expert's pinch point is, a quarter of it with
+    # the aim 15 cm off at near = 5 cm; the gripper term is not weighed.
+    at = fk(HOME)
+    off = {arm: p + [0.15, 0.0, 0.0] for arm, p in at.items()}
+    assert discrepancy(fk, moved, HOME, 0.1, at, 0.05) == pytest.approx(discrepancy(fk, moved, HOME, 0.1))
+    assert discrepancy(fk, moved, HOME, 0.1, off, 0.05) == pytest.approx(0.25 * discrepancy(fk, moved, HOME, 0.1))
     shut = HOME.copy()
     shut[GRIPPER_INDEX["right"]] = 0.0  # open (1) against shut (0): 0.1 m at a scale of 0.1 m per opening
     assert discrepancy(fk, HOME, shut, 0.1) == pytest.approx(0.1)
     with pytest.raises(UsageError, match="release_ratio"):
         DiscrepancyConfig(release_ratio=1.5)
+    with pytest.raises(UsageError, match="near"):
+        DiscrepancyConfig(near=-0.01)
     with pytest.raises(UsageError, match="unknown gate"):
         simulated_operator("eager", CONFIG)
 

@@ -104,6 +104,7 @@ class FoldingExpert:
         self.config = config or ExpertConfig()
         self.ik = BimanualIK(scene_config)
         self.arms: dict[str, _Arm] = {}
+        self.aims: dict[str, np.ndarray] = {}  # per arm, after each action: the point its job works towards
 
     def reset(self, scene: FoldingScene) -> None:
         """Take control from the scene's current state (any moment of an episode)."""
@@ -238,6 +239,7 @@ class FoldingExpert:
             # The same keypoint may be folded again in a later stage: a new stage is a new job.
             if (job, stage) != (st.job, st.stage) and not letting_go:
                 st.job, st.stage, st.phase, st.since = job, stage, "", t
+            aim = None  # what this tick's job works towards: the goal, unless named below
             if letting_go:
                 # Fingers that open and move off at once drag the cloth they just laid: open in place first.
                 goal, opening, speed = st.pinch, 1.0, cfg.speed * 0.3
@@ -258,9 +260,11 @@ class FoldingExpert:
                 goal, opening, speed = self._carry(st, verts[vertex], origin, dest, final, lag, ready, t, dt,
                                                    commanded=st.pinch - offset, opening=st.opening,
                                                    above=LAYER * max(stage, 0))
-                goal = goal + offset
+                goal, aim = goal + offset, final
             else:
                 goal, opening, speed = self._grasp(st, here, verts[vertex], t)
+                aim = verts[vertex]
+            self.aims[arm] = np.array(goal if aim is None else aim, dtype=float)
             step = goal - st.pinch
             dist = np.linalg.norm(step)
             limit = speed / scene.config.control_hz

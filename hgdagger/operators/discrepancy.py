@@ -3,6 +3,10 @@ what the expert would do, before any failure shows, as a person watching the arm
 
 Discrepancy of two actions (14 joint targets each): over both arms, the largest distance between the pinch
 points they command (forward kinematics) plus `gripper_scale` times the difference of their gripper openings.
+With `near` > 0 the distance counts as a person watching would weigh it: in full where it decides the fold
+(the expert's pinch point at the keypoint it grasps, where it lays it, where it lets go), less the further
+the expert's arm still is from that aim (weight near / (near + that distance); a path through free space
+that differs but heads for the same corner is no reason to step in). The gripper term is never scaled.
 
 - While the policy drives, the scripted expert runs in the shadow every tick on the current state: its action
   is computed, not executed (it starts from the pose handed to the policy, and its phases follow the real
@@ -55,18 +59,28 @@ class DiscrepancyConfig:
     gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
     quantile: float = 0.95
     release_holding: bool = False  # hand back once the policy agrees even with a gripper holding (LazyDAgger's rule)
+    near: float = 0.0  # m; > 0: a pinch point's departure counts less the further the expert's is from its aim
 
     def __post_init__(self) -> None:
         if min(self.threshold, self.persist, self.gripper_scale) <= 0:
             raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
+        if self.near < 0:
+            raise UsageError("discrepancy gate: near is a distance, 0 (off) or more.")
         if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
             raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
 
 
-def discrepancy(fk: PinchPoints, a: np.ndarray, b: np.ndarray, gripper_scale: float) -> float:
-    """How far apart two actions command the arms, m (see the module's docstring)."""
+def discrepancy(fk: PinchPoints, a: np.ndarray, b: np.ndarray, gripper_scale: float,
+                aims: dict[str, np.ndarray] | None = None, near: float = 0.0) -> float:
+    """How far apart two actions command the arms, m (see the module's docstring). With `near` > 0, `b` is
+    the expert's action and `aims` where each of its arms is heading (FoldingExpert.aims): an arm's pinch-point
+    distance is scaled by near / (near + the distance from b's pinch point to its aim)."""
     pa, pb = fk(a), fk(b)
-    return max(float(np.linalg.norm(pa[arm] - pb[arm])) + gripper_scale * abs(float(a[i] - b[i]))
+
+    def weight(arm: str) -> float:
+        return 1.0 if near <= 0 else near / (near + float(np.linalg.norm(pb[arm] - aims[arm])))
+
+    return max(weight(arm) * float(np.linalg.norm(pa[arm] - pb[arm])) + gripper_scale * abs(float(a[i] - b[i]))
                for arm, i in GRIPPER_INDEX.items())
 
 
@@ -111,10 +125,12 @@ class DiscrepancyOperator(ScriptedOperator):
         return True  # the gate compares the policy with it, whoever's hands take over
 
     def after_tick(self, executed: np.ndarray, gate: bool) -> None:
-        other = self._proposal if gate else self.shadow_action
-        if other is None:
+        # The policy's action against the expert's: while the operator drives, its hands' are the ones executed.
+        policy, expert, hands = (self._proposal, executed, self.expert) if gate else \
+            (executed, self.shadow_action, self.shadow)
+        if policy is None or expert is None:
             return
-        self.last = d = discrepancy(self.fk, executed, other, self.gate.gripper_scale)
+        self.last = d = discrepancy(self.fk, policy, expert, self.gate.gripper_scale, hands.aims, self.gate.near)
         if gate:
             self._window_max = max(self._window_max, d)
             if self._t - self._window_start >= self.gate.persist - 1e-9:  # a window of the policy's plan ends
@@ -171,7 +187,7 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
             while True:
                 expected = shadow.action(scene)
                 action = policy.action(scene)
-                trace.append(discrepancy(fk, action, expected, gate.gripper_scale))
+                trace.append(discrepancy(fk, action, expected, gate.gripper_scale, shadow.aims, gate.near))
                 info = scene.step(action)
                 if info.done:
                     break
@@ -186,5 +202,5 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
             scene.close()
     peaks = folded or every
     return {"threshold": float(np.quantile(peaks, gate.quantile)), "rule": CALIBRATION, "quantile": gate.quantile,
-            "gripper_scale": gate.gripper_scale, "episodes": episodes, "folded": folds, "ticks": count,
-            "held_max_folded": folded, "held_max_all": every, "seed": seed}
+            "gripper_scale": gate.gripper_scale, "near": gate.near, "episodes": episodes, "folded": folds,
+            "ticks": count, "held_max_folded": folded, "held_max_all": every, "seed": seed}
