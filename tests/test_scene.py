@@ -93,34 +93,59 @@ def test_blow_up_ends_the_episode_as_failed_without_raising(scene):
     assert not info.outcome.success
 
 
-def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up():
-    """Pants, seed 5008: with the shoulders and elbows undamped (as gym-aloha ships them), the right arm
-    carrying a stacked pinch starts a shoulder-elbow oscillation at 9.6 s that blows the simulation up by
-    9.8 s. The same state, with the scene's damping restored there, goes on for a second unharmed."""
-    config = SceneConfig(task="pants", cameras=())
-    runs = {}
-    for restore in (False, True):
-        scene = FoldingScene(config)
-        scene.reset(5008)
-        m = scene.model
-        dofs = [m.jnt_dofadr[m.joint(f"vx300s_{arm}/{j}").id] for arm in ARMS for j in ("shoulder", "elbow")]
-        damping = m.dof_damping[dofs].copy()
-        assert np.all(damping > 0)
-        m.dof_damping[dofs] = 0.0
-        expert = FoldingExpert(scene_config=config)
-        expert.reset(scene)
-        while scene.t < 9.6 - 1e-9 and not scene.blown_up:
+def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at: float, until: float,
+                    catch: bool = True) -> tuple[bool, float]:
+    """The expert's episode with the damping of the `undamped` joints removed (gym-aloha ships none) and put
+    back at `restore_at` s (never if that is past `until`), without the catch plane if not `catch`, run to
+    `until` s: whether it blew up, and the lowest any cloth vertex went."""
+    scene = FoldingScene(SceneConfig(task=task, cameras=()))
+    scene.reset(seed)
+    m = scene.model
+    dofs = [m.jnt_dofadr[m.joint(f"vx300s_{arm}/{j}").id] for arm in ARMS for j in undamped]
+    damping = m.dof_damping[dofs].copy()
+    assert np.all(damping > 0)
+    m.dof_damping[dofs] = 0.0
+    if not catch:
+        plane = m.geom("table_catch").id
+        m.geom_contype[plane] = m.geom_conaffinity[plane] = 0
+    expert = FoldingExpert(scene_config=scene.config)
+    expert.reset(scene)
+    lowest = 0.0
+    for t, restore in ((restore_at, True), (until, False)):
+        while scene.t < min(t, until) - 1e-9 and not scene.blown_up:
             scene.step(expert.action(scene))
-        assert not scene.blown_up
+            lowest = min(lowest, float(scene.cloth()[:, 2].min()))
         if restore:
             m.dof_damping[dofs] = damping
-        while scene.t < 10.6 - 1e-9 and not scene.blown_up:
-            scene.step(expert.action(scene))
-        runs[restore] = scene.blown_up
-        scene.close()
+    scene.close()
+    return scene.blown_up, lowest
+
+
+@pytest.mark.parametrize(("task", "seed", "joints", "at"), [
+    # An arm carrying a stacked pinch: a shoulder-elbow oscillation from 9.6 s, blown up by 9.8 s.
+    ("pants", 5008, ("shoulder", "elbow", "wrist_rotate"), 9.6),
+    # The free arm's wrist rotation runs away as it approaches over the cloth, blown up by 11.04 s.
+    ("skirt", 5077, ("wrist_rotate",), 10.84),
+])
+def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up(task, seed, joints, at):
+    """Undamped, the episode blows up within a second of `at`; the same state with the scene's damping
+    restored there goes on for that second unharmed."""
+    runs = {restore: _run_the_expert(task, seed, joints, at if restore else np.inf, at + 1.0)[0]
+            for restore in (False, True)}
     if not runs[False]:
-        pytest.skip("this machine's arithmetic did not reach the undamped blow-up of seed 5008")
+        pytest.skip(f"this machine's arithmetic did not reach the undamped blow-up of {task} seed {seed}")
     assert runs == {False: True, True: False}
+
+
+def test_a_vertex_pressed_between_two_tiles_is_caught_below_the_table_top():
+    """Skirt seed 5156 (its wrists undamped): at 15.1 s the free arm presses a vertex 3 mm from a seam of the
+    tiles. Without the catch plane it slips 2.7 cm down between them (once, it fell on until the scene counted
+    a blow-up); with the plane it stays within the plane's depth."""
+    lowest = {catch: _run_the_expert("skirt", 5156, ("wrist_rotate",), np.inf, 15.3, catch=catch)[1]
+              for catch in (False, True)}
+    if lowest[False] > -0.02:
+        pytest.skip("this machine's arithmetic did not press skirt seed 5156's vertex between the tiles")
+    assert lowest[False] < -0.02 and lowest[True] > -0.008, lowest  # the plane at -1 cm, a 5 mm vertex, soft contact
 
 
 def test_nan_action_is_refused(scene):

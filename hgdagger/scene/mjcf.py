@@ -29,6 +29,9 @@ TABLE_Y = 0.6
 TILE = 0.1  # m, tile edge
 # Deep tiles: a vertex pressed below the top is pushed back up, never out through a thin slab's bottom.
 TILE_DEPTH = 0.1
+# A vertex pressed into the seam between two tiles is pushed sideways by both and can slip down between them
+# (a skirt vertex did, 3 mm from a seam, and fell for 14 s); a plane this far below the top catches it.
+CATCH_DEPTH = 0.01
 CLOTH_CENTER = (0.0, 0.5)
 CLOTH_HEIGHT = 0.006  # m, vertex centres above the table when flat (about the contact radius)
 CLOTH_RADIUS = 0.005  # m, vertex contact radius
@@ -38,8 +41,10 @@ _FORCES = {"waist": 150, "shoulder": 300, "elbow": 100, "forearm_roll": 100}
 # N m s/rad on the two big joints, which gym-aloha ships undamped; implicitfast integrates it implicitly. At the
 # 10 ms step, an arm carrying a stacked pinch of cloth could start a shoulder-elbow oscillation that flips sign
 # every step and blows the simulation up (3 in 50 shirt or pants episodes). 0.5 stopped each one seen, from
-# the state it began in; 1.0 leaves a towel policy's success as it was (docs/scene.md).
-_DAMPING = {"shoulder": 1.0, "elbow": 1.0}
+# the state it began in; 1.0 leaves a towel policy's success as it was (docs/scene.md). The wrist rotation
+# (gain 20) of a free arm approaching over the cloth could run away the same way as its contacts jumped (a
+# skirt episode); 0.1 stopped it from 0.2 s before, 0.03 too.
+_DAMPING = {"shoulder": 1.0, "elbow": 1.0, "wrist_rotate": 0.1}
 
 
 def aloha_assets() -> Path:
@@ -104,6 +109,8 @@ def _table(world: ET.Element) -> None:
     hx, hy = TABLE_HALF
     ET.SubElement(world, "geom", name="table_top", type="box", size=f"{hx} {hy} 0.02",
                   pos=f"0 {TABLE_Y} -0.02", material="table", contype="0", conaffinity="0", group="1")
+    ET.SubElement(world, "geom", name="table_catch", type="plane", size=f"{hx} {hy} 0.01",
+                  pos=f"0 {TABLE_Y} {-CATCH_DEPTH}", group="3", friction="1 0.005 0.0001")
     nx, ny = round(2 * hx / TILE), round(2 * hy / TILE)
     tx, ty = 2 * hx / nx, 2 * hy / ny
     for i in range(nx):
