@@ -43,8 +43,8 @@ _FORCES = {"waist": 150, "shoulder": 300, "elbow": 100, "forearm_roll": 100}
 # every step and blows the simulation up (3 in 50 shirt or pants episodes). 0.5 stopped each one seen, from
 # the state it began in; 1.0 leaves a towel policy's success as it was (docs/scene.md). The wrist rotation
 # (gain 20) of a free arm approaching over the cloth could run away the same way as its contacts jumped (a
-# skirt episode); 0.1 stopped it from 0.2 s before, 0.03 too.
-_DAMPING = {"shoulder": 1.0, "elbow": 1.0, "wrist_rotate": 0.1}
+# skirt episode); 0.03 stopped it from 0.2 s before (0.1 too, but pants folded 0 of 10 seeds with it, 3 without).
+_DAMPING = {"shoulder": 1.0, "elbow": 1.0, "wrist_rotate": 0.03}
 
 
 def aloha_assets() -> Path:
