@@ -61,12 +61,15 @@ class BimanualIK:
         self.limits = [mink.ConfigurationLimit(self.model)]
         m = self.model
         self.qadr = np.array([m.jnt_qposadr[m.joint(f"vx300s_{s}/{j}").id] for s in ARMS for j in ARM_JOINTS])
-        self.q = self.configuration.q.copy()
+        self._rest = self.configuration.q.copy()
         self.set_joints(HOME)
         self.posture.set_target(self.q)
 
     def set_joints(self, q14: np.ndarray) -> None:
-        """Restart the solve from the 14-number joint state `q14` (e.g. the robot's measured pose)."""
+        """Restart the solve from the 14-number joint state `q14` (e.g. the robot's measured pose). The other
+        joints (the fingers, which the solve moves a little) start from rest too: what an earlier solve left
+        there must not steer this one (it made one skirt episode blow up or not by the episode before it)."""
+        self.q = self._rest.copy()
         self.q[self.qadr] = np.concatenate([q14[0:6], q14[7:13]])
         self.configuration.update(self.q)
 

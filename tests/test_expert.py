@@ -5,7 +5,7 @@ import numpy as np
 from hgdagger.evaluate import evaluate, run_episode
 from hgdagger.experts import FoldingExpert
 from hgdagger.experts.random_motion import RandomMotion
-from hgdagger.scene import SceneConfig
+from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.mjcf import ARMS
 
 
@@ -113,3 +113,27 @@ def test_an_expert_started_mid_grasp_or_mid_carry_commands_what_the_running_one_
         assert max(gaps) < 0.035, (step / 50, phases, max(gaps))
         checked += 1
     assert checked >= 8
+
+
+def test_an_expert_reset_for_an_episode_acts_as_a_fresh_one_whatever_it_ran_before():
+    # One expert serves every episode of an evaluation: what an earlier episode left in its solver (the
+    # fingers' joints) must not change its commands in the next.
+    config = SceneConfig(task="skirt", cameras=())
+    scene = FoldingScene(config)
+
+    def commands(expert: FoldingExpert) -> np.ndarray:
+        scene.reset(5186)
+        expert.reset(scene)
+        sent = []
+        for _ in range(150):
+            sent.append(expert.action(scene))
+            scene.step(sent[-1])
+        return np.array(sent)
+
+    used = FoldingExpert(scene_config=config)
+    scene.reset(5185)
+    used.reset(scene)
+    for _ in range(300):
+        scene.step(used.action(scene))
+    assert np.array_equal(commands(used), commands(FoldingExpert(scene_config=config)))
+    scene.close()
