@@ -266,7 +266,7 @@ def collect(
     found = json.loads(calibration.read_text()) if calibration.exists() else {}
     # The threshold was measured with the calibration's weighting: the two go together unless both are given.
     threshold = float(found.get("threshold", DiscrepancyConfig.threshold)) if threshold is None else threshold
-    near = float(found.get("near", 0.0)) if gate_near is None else gate_near
+    near = float(found.get("near", DiscrepancyConfig.near)) if gate_near is None else gate_near
     discrepancy = DiscrepancyConfig(threshold=threshold, near=near, release_holding=gate_release_holding)
     from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
 
