@@ -313,8 +313,9 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
                              release_holding=cfg.gate_release_holding, near=cfg.gate_near)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
-    if (found.get("rule"), found.get("quantile"), found.get("gripper_scale"), found.get("near", DiscrepancyConfig.near)) != \
-            (CALIBRATION, gate.quantile, gate.gripper_scale, gate.near):
+    measured = (found.get("rule"), found.get("quantile"), found.get("gripper_scale"),
+                found.get("near", DiscrepancyConfig.near))
+    if measured != (CALIBRATION, gate.quantile, gate.gripper_scale, gate.near):
         say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
             f"demonstrations' seeds (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):

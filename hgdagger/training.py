@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,15 @@ def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cfg:
                "actions": torch.from_numpy(b.actions.astype(np.float32)), "valid": torch.from_numpy(b.mask)}
 
 
+def reads_instruction(cfg: PolicyConfig, ds: Dataset) -> PolicyConfig:
+    """A fresh state-lane policy reads its instruction (one token) where the dataset holds several tasks. One
+    task's instruction tells it nothing, and with the token on, one task's DAgger rounds fell below round 0
+    where without it they rose (docs/benchmarks.md). The image lane always reads it, through its backbone."""
+    if cfg.lane != "state":
+        return cfg
+    return replace(cfg, instruction_token=len(ds.schema.tasks) > 1)
+
+
 def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "tiny", steps: int = 1000,
                     batch_size: int = 8, lr: float = 3e-4, parent: Path | None = None,
                     weights: dict[int, float] | None = None, failed_weight: float = 1.0, resume: bool = False,
@@ -80,7 +90,7 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
             policy = load_checkpoint(start).train()
             cfg: PolicyConfig = policy.cfg
         else:
-            cfg = get_preset(preset)
+            cfg = reads_instruction(get_preset(preset), ds)
             check_lane(cfg, ds, dataset)  # before its statistics are read from what the dataset may lack
             torch.manual_seed(seed)
             policy = VLAPolicy(cfg)

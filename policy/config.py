@@ -88,16 +88,15 @@ class PolicyConfig:
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(),
-    # The low-dimensional lane: the same kind of expert, half as wide, on the joint state, the nine keypoints of
-    # the garment and the instruction, sampled in 5 Euler steps: a CPU runs a chain in minutes (docs/policy.md).
+    # The low-dimensional lane: the same kind of expert, half as wide, on the joint state and the nine keypoints
+    # of the garment, sampled in 5 Euler steps: a CPU runs a chain in minutes (docs/policy.md). Training turns
+    # its instruction token on where the dataset holds several tasks (hgdagger/training.py).
     "state": PolicyConfig(name="state", lane="state", keypoints=9, cameras=(), denoise_steps=5,
-                          instruction_token=True,
                           backbone=BackboneConfig(hidden_size=64, heads=2, kv_heads=1, head_dim=32,
                                                   intermediate_size=128)),
     # The state lane at the tiny preset's width: twice the state preset's, for a learner that must fit both
     # the demonstrations and the operator's recoveries.
-    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5,
-                               instruction_token=True),
+    "state-wide": PolicyConfig(name="state-wide", lane="state", keypoints=9, cameras=(), denoise_steps=5),
     # The paper's scale: real Qwen3-VL weights from a local folder (no hub access at run time).
     "qwen3vl-2b": PolicyConfig(name="qwen3vl-2b", backbone=BackboneConfig(path="models/Qwen3-VL-2B-Instruct"),
                                init_expert_from_backbone=True),

@@ -13,6 +13,7 @@ import torch
 
 from hgdagger.scene import get_task
 from hgdagger.store import Dataset
+from policy.checkpoint import read_config
 from policy.config import get_preset
 from policy.model import VLAPolicy
 
@@ -24,7 +25,7 @@ def hgdagger(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 
 def test_the_state_lane_reads_its_instruction_only_with_the_instruction_token():
     torch.manual_seed(0)
-    told, blind = VLAPolicy(get_preset("state")), VLAPolicy(replace(get_preset("state"), instruction_token=False))
+    told, blind = VLAPolicy(replace(get_preset("state"), instruction_token=True)), VLAPolicy(get_preset("state"))
     keypoints, state = torch.randn(1, 27), torch.randn(1, 14)
     towel, shirt = get_task("towel").instruction, get_task("shirt").instruction
     with torch.no_grad():
@@ -48,6 +49,7 @@ def test_two_tasks_mix_seed_by_seed_in_demos_and_come_per_task_in_eval(tmp_path)
 
     r = hgdagger("train", "--dataset", "./mt", "--preset", "state", "--steps", "2", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert read_config(tmp_path / "checkpoints" / "mt" / "train").instruction_token  # two tasks: it is told which
     r = hgdagger("eval", "--policy", "checkpoints/mt/train", "--task", "shirt,towel", "--episodes", "2",
                  "--seed", "5000", "--time-limit", "1", "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]

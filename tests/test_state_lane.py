@@ -168,15 +168,15 @@ def test_the_image_lane_refuses_a_camera_less_dataset_and_the_state_lane_an_old_
     assert not (tmp_path / "y").exists()
 
 
-def test_the_wide_state_preset_trains_on_the_same_dataset_at_twice_the_width(chains, tmp_path):
+def test_the_wide_state_preset_trains_on_the_same_dataset_at_twice_the_width_without_an_instruction(chains, tmp_path):
     cwd, _ = chains
     for preset in ("state", "state-wide"):
         r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", preset, "--steps", "2", "--out",
                      str(tmp_path / preset), cwd=cwd)
         assert r.returncode == 0, r.stderr
-    width = {p: json.loads((tmp_path / p / "config.json").read_text())["policy"]["backbone"]["hidden_size"]
-             for p in ("state", "state-wide")}
-    assert width == {"state": 64, "state-wide": 128}
+    configs = {p: json.loads((tmp_path / p / "config.json").read_text())["policy"] for p in ("state", "state-wide")}
+    assert {p: c["backbone"]["hidden_size"] for p, c in configs.items()} == {"state": 64, "state-wide": 128}
+    assert not any(c["instruction_token"] for c in configs.values())  # one task: no instruction to read
 
 
 def test_keypoints_travel_through_lerobot_and_back(chains, tmp_path):
