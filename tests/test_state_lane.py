@@ -13,6 +13,7 @@ import pytest
 
 from hgdagger.scene import STATE_NAMES, Observation
 from hgdagger.store import Dataset, Recorder, Schema
+from policy.checkpoint import read_config
 
 
 def hgdagger(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -174,9 +175,9 @@ def test_the_wide_state_preset_trains_on_the_same_dataset_at_twice_the_width_wit
         r = hgdagger("train", "--dataset", "./exp-chain0", "--preset", preset, "--steps", "2", "--out",
                      str(tmp_path / preset), cwd=cwd)
         assert r.returncode == 0, r.stderr
-    configs = {p: json.loads((tmp_path / p / "config.json").read_text())["policy"] for p in ("state", "state-wide")}
-    assert {p: c["backbone"]["hidden_size"] for p, c in configs.items()} == {"state": 64, "state-wide": 128}
-    assert not any(c["instruction_token"] for c in configs.values())  # one task: no instruction to read
+    configs = {p: read_config(tmp_path / p) for p in ("state", "state-wide")}
+    assert {p: c.backbone.hidden_size for p, c in configs.items()} == {"state": 64, "state-wide": 128}
+    assert not any(c.instruction_token for c in configs.values())  # one task: no instruction to read
 
 
 def test_keypoints_travel_through_lerobot_and_back(chains, tmp_path):
