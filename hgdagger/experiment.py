@@ -48,6 +48,7 @@ from hgdagger.store.schema import read_json, write_json
 
 CHAIN_SEEDS = 1000  # chain k demonstrates from seed + 1000 k and collects round r from 10,000 r + 1000 k
 MAX_CHAINS = 5  # chain 4's demonstrations end before the held-out seeds start at 5000
+CALIBRATION_OFFSET = CHAIN_SEEDS // 2  # chain k calibrates its gate from seed + 1000 k + 500
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,11 +106,17 @@ class ExperimentConfig:
         collected = self.episodes_per_round * len(self.tasks)  # a round's episodes: one seed each
         if not 0 <= self.chain < MAX_CHAINS or max(self.demo_episodes, collected) > CHAIN_SEEDS:
             raise UsageError(f"experiment: at most {MAX_CHAINS} chains of at most {CHAIN_SEEDS} episodes a round.")
+        if self.gate == "discrepancy" and max(self.demo_episodes, self.calibration_episodes) > CALIBRATION_OFFSET:
+            raise UsageError(f"experiment: the discrepancy gate takes at most {CALIBRATION_OFFSET} demonstrations "
+                             f"and {CALIBRATION_OFFSET} calibration episodes (their seeds lie side by side).")
         held = self.held_out()
         planned = {"the demonstrations": range(self.demo_seed(), self.demo_seed() + self.demo_episodes)}
         planned |= {f"round {r}'s collection": range(self.collection_seed(r),
                                                       self.collection_seed(r) + collected)
                     for r in range(1, self.rounds + 1)}
+        if self.gate == "discrepancy":
+            planned["the gate's calibration"] = range(self.calibration_seed(),
+                                                      self.calibration_seed() + self.calibration_episodes)
         for what, seeds in planned.items():
             if max(seeds.start, held.start) < min(seeds.stop, held.stop):
                 raise UsageError(f"experiment: the held-out seeds {held.start}-{held.stop - 1} overlap {what} "
@@ -132,6 +139,11 @@ class ExperimentConfig:
 
     def collection_seed(self, r: int) -> int:
         return collection_seed(r) + CHAIN_SEEDS * self.chain
+
+    def calibration_seed(self) -> int:
+        """The discrepancy gate's calibration rollouts: seeds the chain never demonstrates, collects or evaluates
+        (the round-0 policy folds its own demonstrations' seeds more often than new ones)."""
+        return self.demo_seed() + CALIBRATION_OFFSET
 
 
 def chain_config(cfg: ExperimentConfig, k: int) -> ExperimentConfig:
@@ -314,13 +326,14 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
     measured = (found.get("rule"), found.get("quantile"), found.get("gripper_scale"),
-                found.get("near", DiscrepancyConfig.near))
-    if measured != (CALIBRATION, gate.quantile, gate.gripper_scale, gate.near):
-        say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from the "
-            f"demonstrations' seeds (quantile {gate.quantile:g})")
+                found.get("near", DiscrepancyConfig.near), found.get("seed"))
+    seed = cfg.calibration_seed()
+    if measured != (CALIBRATION, gate.quantile, gate.gripper_scale, gate.near, seed):
+        say(f"discrepancy gate: calibrating on {cfg.calibration_episodes} round-0 rollouts from unseen seeds "
+            f"{seed}-{seed + cfg.calibration_episodes - 1} (quantile {gate.quantile:g})")
         with log.timed(0, "calibrate"):
             found = calibrate_threshold(PolicyController(round_checkpoint(cfg.dataset, 0)), scene,
-                                        cfg.calibration_episodes, cfg.demo_seed(), gate, tasks=cfg.tasks)
+                                        cfg.calibration_episodes, seed, gate, tasks=cfg.tasks)
         write_json(kept, found)
     return replace(gate, threshold=found["threshold"])
 

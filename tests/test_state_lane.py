@@ -71,7 +71,8 @@ def test_each_chain_has_its_own_seeds_a_calibrated_gate_and_camera_less_frames_w
         keypoints = ds.reader(0).read("observation.keypoints")
         assert keypoints.shape == (ds.info(0).frames, 27) and np.ptp(keypoints[:, 2::3]) > 0.02  # corners lifted
         gate = json.loads((cwd / "checkpoints" / f"exp-chain{k}" / "round_000" / "gate.json").read_text())
-        assert gate["threshold"] > 0 and gate["episodes"] == 1 and gate["seed"] == 1000 * k
+        # Calibrated on a seed the chain's round-0 policy never saw, not on its demonstrations'.
+        assert gate["threshold"] > 0 and gate["episodes"] == 1 and gate["seed"] == 1000 * k + 500
         lineage = json.loads((cwd / "checkpoints" / f"exp-chain{k}" / "round_002" / "lineage.json").read_text())
         assert lineage["seed"] == k and lineage["preset"] == "state"
         kept = json.loads((cwd / "checkpoints" / f"exp-chain{k}" / "round_002" / "evaluations.json").read_text())
@@ -79,6 +80,10 @@ def test_each_chain_has_its_own_seeds_a_calibrated_gate_and_camera_less_frames_w
     # The round-1 episodes of both chains were gated by the calibrated threshold.
     phases = json.loads((cwd / "reports" / "exp-chain0" / "phases.json").read_text())
     assert phases["0"]["calibrate_s"] > 0
+    refused = hgdagger(*EXPERIMENT, "--dataset", "./wide", "--demo-episodes", "501", cwd=cwd)
+    assert refused.returncode == 2 and "at most 500 demonstrations and 500 calibration episodes" in \
+        refused.stderr.strip().splitlines()[-1], refused.stderr
+    assert not (cwd / "wide-chain0").exists()
 
 
 def test_the_failure_gate_starts_from_the_same_round_0_and_a_chain_of_its_own_is_not_overwritten(chains):

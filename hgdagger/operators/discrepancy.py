@@ -24,12 +24,14 @@ that differs but heads for the same corner is no reason to step in). The gripper
   default.
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
-alone from the demonstrations' seeds, and each episode's largest discrepancy held for `persist` s (what the
-gate would have had to exceed to take over) is noted; the threshold is the `quantile` of those over the
-episodes it folded (every episode if it folded none). So a policy that behaves as it did in its own folds
-is taken over in about 1 - quantile of them (from a handful of folds, the quantile is about their
-largest). A quantile of the per-tick discrepancy lay inside the range of those held maxima, so the gate
-took over in most folds (docs/benchmarks.md).
+alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
+largest discrepancy held for `persist` s (what the gate would have had to exceed to take over) is noted; the
+threshold is the `quantile` of those over the episodes it folded (every episode if it folded none). So a
+policy that behaves as it did in its own folds is taken over in about 1 - quantile of them (from a handful of
+folds, the quantile is about their largest). A quantile of the per-tick discrepancy lay inside the range of
+those held maxima, so the gate took over in most folds; calibrated on the demonstrations' own seeds (which
+the round-0 policy folds more often, and closer to the expert), it took over in three quarters of the episodes
+of round 1 (docs/benchmarks.md).
 """
 
 from __future__ import annotations
