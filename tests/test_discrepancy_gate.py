@@ -10,7 +10,13 @@ from hgdagger.experts import FoldingExpert
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators import GatingConfig
-from hgdagger.operators.discrepancy import DiscrepancyConfig, calibrate_threshold, discrepancy, held_max
+from hgdagger.operators.discrepancy import (
+    DiscrepancyConfig,
+    DiscrepancyMeter,
+    calibrate_threshold,
+    discrepancy,
+    held_max,
+)
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.observation import GRIPPER_INDEX, HOME
 from hgdagger.session import Session
@@ -54,9 +60,10 @@ class Detour(Drifting):
         return action
 
 
-def first_takeover(scene, policy, gate: str, threshold: float = 0.03, near: float = 0.0) -> tuple[float | None, str]:
+def first_takeover(scene, policy, gate: str, threshold: float = 0.03, near: float = 0.0,
+                   lag: float = 0.0) -> tuple[float | None, str]:
     """When and why the gate first takes over (None: never, to the episode's end)."""
-    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold, near=near))
+    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold, near=near, lag=lag))
     session = Session(scene, policy, operator, seed=3)
     while not session.gate and not session.results:
         decision = operator.decide(scene, session.last_info, session.gate)
@@ -83,6 +90,56 @@ def test_weighed_by_the_nearness_of_the_aim_a_detour_through_free_space_passes_a
     assert first_takeover(scene, Detour(), "discrepancy", near=0.05) == (None, "")
     at, reason = first_takeover(scene, Drifting(), "discrepancy", near=0.05)
     assert reason == "discrepancy" and at < 3.0
+
+
+class Lagging(Drifting):
+    """The expert's own commands, each sent `delay` s late: the same path, behind it."""
+
+    def __init__(self, delay: float) -> None:
+        super().__init__()
+        self.ticks = round(delay * CONFIG.control_hz)
+
+    def reset(self, scene: FoldingScene) -> None:
+        super().reset(scene)
+        self.sent: list[np.ndarray] = []
+
+    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
+        self.sent.append(self.expert.action(scene))
+        return self.sent[max(0, len(self.sent) - 1 - self.ticks)]
+
+
+def test_with_a_lag_a_policy_behind_on_the_expert_path_has_not_departed_and_a_drift_still_has(scene):
+    # The expert's first 2 s from seed 3 (the swing out and the reach), and the same commands 0.3 s late.
+    expert = FoldingExpert(scene_config=CONFIG)
+    scene.reset(3)
+    expert.reset(scene)
+    path = []
+    for _ in range(100):
+        path.append(expert.action(scene))
+        scene.step(path[-1])
+    late = [path[max(0, t - 15)] for t in range(len(path))]
+    fk = PinchPoints(CONFIG)
+
+    def trace(a, b, lag: float) -> np.ndarray:
+        meter = DiscrepancyMeter(fk, DiscrepancyConfig(lag=lag), CONFIG.control_hz)
+        return np.array([meter(x, y) for x, y in zip(a, b, strict=True)])
+
+    plain, tolerant = trace(late, path, 0.0), trace(late, path, 0.5)
+    assert plain.tolist() == [discrepancy(fk, x, y, 0.1) for x, y in zip(late, path, strict=True)]
+    assert plain.max() > 0.03 and tolerant.max() < 1e-9  # 0.3 s behind: centimetres apart, yet on the path
+    assert trace(path, late, 0.5).max() < 1e-9  # ahead of it, likewise
+    assert trace(late, path, 0.2).max() > 0.01  # more behind than the lag: a departure again
+    # Off the path: the left waist turned 0.1 rad is as far from every recent command as from the current one.
+    turned = [x + np.eye(len(x))[0] * 0.1 for x in path]
+    off = trace(turned, path, 0.0)[50:]
+    assert off.min() > 0.02 and trace(turned, path, 0.5)[50:].min() > 0.5 * off.min()
+    # In the closed loop: the plain gate takes over a policy 0.3 s behind the expert for its discrepancy, the
+    # lag-tolerant one leaves it to the failure rules; a drift it takes over as before.
+    early, reason = first_takeover(scene, Lagging(0.3), "discrepancy")
+    later, backstop = first_takeover(scene, Lagging(0.3), "discrepancy", lag=0.5)
+    assert reason == "discrepancy" and backstop != "discrepancy" and later > early, (early, later, backstop)
+    at, reason = first_takeover(scene, Drifting(), "discrepancy", lag=0.5)
+    assert reason == "discrepancy" and at < 2.0
 
 
 def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):
@@ -144,6 +201,8 @@ def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():
         DiscrepancyConfig(release_ratio=1.5)
     with pytest.raises(UsageError, match="near"):
         DiscrepancyConfig(near=-0.01)
+    with pytest.raises(UsageError, match="lag"):
+        DiscrepancyConfig(lag=-0.1)
     with pytest.raises(UsageError, match="unknown gate"):
         simulated_operator("eager", CONFIG)
 

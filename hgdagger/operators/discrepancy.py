@@ -36,6 +36,7 @@ of round 1 (docs/benchmarks.md).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,14 +63,33 @@ class DiscrepancyConfig:
     quantile: float = 0.95
     release_holding: bool = False  # hand back once the policy agrees even with a gripper holding (LazyDAgger's rule)
     near: float = 0.0  # m; > 0: a pinch point's departure counts less the further the expert's is from its aim
+    lag: float = 0.0  # s; > 0: a policy this far behind or ahead of the expert on the same path has not departed
 
     def __post_init__(self) -> None:
         if min(self.threshold, self.persist, self.gripper_scale) <= 0:
             raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
-        if self.near < 0:
-            raise UsageError("discrepancy gate: near is a distance, 0 (off) or more.")
+        if self.near < 0 or self.lag < 0:
+            raise UsageError("discrepancy gate: near (a distance) and lag (a time) are 0 (off) or more.")
         if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
             raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
+
+
+def _arms(fk: PinchPoints, action: np.ndarray) -> np.ndarray:
+    """Each arm's commanded pinch point and gripper opening (GRIPPER_INDEX's order), (2, 4)."""
+    points = fk(action)
+    return np.array([[*points[arm], action[i]] for arm, i in GRIPPER_INDEX.items()])
+
+
+def _weights(b: np.ndarray, aims: dict[str, np.ndarray] | None, near: float) -> np.ndarray:
+    if near <= 0:
+        return np.ones(len(GRIPPER_INDEX))
+    to_aim = np.linalg.norm(b[:, :3] - np.array([aims[arm] for arm in GRIPPER_INDEX]), axis=-1)
+    return near / (near + to_aim)
+
+
+def _apart(a: np.ndarray, b: np.ndarray, gripper_scale: float, weights: np.ndarray) -> np.ndarray:
+    """Per arm, how far apart (..., 2, 4) arm commands are, m."""
+    return weights * np.linalg.norm(a[..., :3] - b[..., :3], axis=-1) + gripper_scale * np.abs(a[..., 3] - b[..., 3])
 
 
 def discrepancy(fk: PinchPoints, a: np.ndarray, b: np.ndarray, gripper_scale: float,
@@ -77,13 +97,34 @@ def discrepancy(fk: PinchPoints, a: np.ndarray, b: np.ndarray, gripper_scale: fl
     """How far apart two actions command the arms, m (see the module's docstring). With `near` > 0, `b` is
     the expert's action and `aims` where each of its arms is heading (FoldingExpert.aims): an arm's pinch-point
     distance is scaled by near / (near + the distance from b's pinch point to its aim)."""
-    pa, pb = fk(a), fk(b)
+    pb = _arms(fk, b)
+    return float(_apart(_arms(fk, a), pb, gripper_scale, _weights(pb, aims, near)).max())
 
-    def weight(arm: str) -> float:
-        return 1.0 if near <= 0 else near / (near + float(np.linalg.norm(pb[arm] - aims[arm])))
 
-    return max(weight(arm) * float(np.linalg.norm(pa[arm] - pb[arm])) + gripper_scale * abs(float(a[i] - b[i]))
-               for arm, i in GRIPPER_INDEX.items())
+class DiscrepancyMeter:
+    """The discrepancy of a stream of (policy, expert) action pairs, tick by tick. With the gate's `lag` > 0, an
+    arm commanding where the other stream commanded within the last `lag` s counts as on the same path, behind
+    or ahead of it, not departed from it: per arm the smaller of (a now against b's recent commands) and (b now
+    against a's recent ones). With `lag` 0 it is `discrepancy` of each pair."""
+
+    def __init__(self, fk: PinchPoints, gate: DiscrepancyConfig, control_hz: float) -> None:
+        self.fk, self.gate = fk, gate
+        self.window = int(round(gate.lag * control_hz)) + 1
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the recent commands (the streams compared change: a takeover, a hand-back, a new episode)."""
+        self._a: deque[np.ndarray] = deque(maxlen=self.window)
+        self._b: deque[np.ndarray] = deque(maxlen=self.window)
+
+    def __call__(self, a: np.ndarray, b: np.ndarray, aims: dict[str, np.ndarray] | None = None) -> float:
+        pa, pb = _arms(self.fk, a), _arms(self.fk, b)
+        self._a.append(pa)
+        self._b.append(pb)
+        weights, scale = _weights(pb, aims, self.gate.near), self.gate.gripper_scale
+        behind = _apart(pa, np.asarray(self._b), scale, weights).min(axis=0)
+        ahead = _apart(np.asarray(self._a), pb, scale, weights).min(axis=0)
+        return float(np.minimum(behind, ahead).max())
 
 
 class DiscrepancyOperator(ScriptedOperator):
@@ -93,6 +134,7 @@ class DiscrepancyOperator(ScriptedOperator):
                  scene_config: SceneConfig | None = None) -> None:
         self.gate = config or DiscrepancyConfig()
         self.fk = PinchPoints(scene_config)
+        self.meter = DiscrepancyMeter(self.fk, self.gate, (scene_config or SceneConfig()).control_hz)
         super().__init__(gating, scene_config)
 
     def start_episode(self) -> None:
@@ -101,16 +143,19 @@ class DiscrepancyOperator(ScriptedOperator):
         self._above_since: float | None = None
         self._window_start, self._window_max, self._agreed = 0.0, 0.0, False
         self.last = 0.0  # the latest tick's discrepancy
+        self.meter.reset()
         self._t = 0.0
 
     def take_control(self, scene: FoldingScene) -> None:
         super().take_control(scene)
         self._window_start, self._window_max, self._agreed = scene.t, 0.0, False
         self._proposal, self._policy_restart = None, True
+        self.meter.reset()
 
     def release(self) -> None:
         super().release()
         self._above_since = None
+        self.meter.reset()
 
     # -- watching --------------------------------------------------------------------------------------------
     def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
@@ -132,7 +177,7 @@ class DiscrepancyOperator(ScriptedOperator):
             (executed, self.shadow_action, self.shadow)
         if policy is None or expert is None:
             return
-        self.last = d = discrepancy(self.fk, policy, expert, self.gate.gripper_scale, hands.aims, self.gate.near)
+        self.last = d = self.meter(policy, expert, hands.aims)
         if gate:
             self._window_max = max(self._window_max, d)
             if self._t - self._window_start >= self.gate.persist - 1e-9:  # a window of the policy's plan ends
@@ -176,7 +221,7 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
     held for `persist` s, else of every episode's) and what it was computed from."""
     gate = gate or DiscrepancyConfig()
     scenes = task_scenes(config, tasks)
-    shadow, fk = FoldingExpert(scene_config=config), PinchPoints(config)
+    shadow, meter = FoldingExpert(scene_config=config), DiscrepancyMeter(PinchPoints(config), gate, config.control_hz)
     ticks = int(round(gate.persist * config.control_hz)) + 1  # the gate acts once the time above reaches persist
     folded, every, folds, count = [], [], 0, 0
     try:
@@ -185,11 +230,12 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
             scene.reset(seed + k)
             policy.reset(scene)
             shadow.reset(scene)
+            meter.reset()
             trace = []
             while True:
                 expected = shadow.action(scene)
                 action = policy.action(scene)
-                trace.append(discrepancy(fk, action, expected, gate.gripper_scale, shadow.aims, gate.near))
+                trace.append(meter(action, expected, shadow.aims))
                 info = scene.step(action)
                 if info.done:
                     break
@@ -204,5 +250,5 @@ def calibrate_threshold(policy, config: SceneConfig, episodes: int, seed: int,
             scene.close()
     peaks = folded or every
     return {"threshold": float(np.quantile(peaks, gate.quantile)), "rule": CALIBRATION, "quantile": gate.quantile,
-            "gripper_scale": gate.gripper_scale, "near": gate.near, "episodes": episodes, "folded": folds,
-            "ticks": count, "held_max_folded": folded, "held_max_all": every, "seed": seed}
+            "gripper_scale": gate.gripper_scale, "near": gate.near, "lag": gate.lag, "episodes": episodes,
+            "folded": folds, "ticks": count, "held_max_folded": folded, "held_max_all": every, "seed": seed}
