@@ -28,6 +28,8 @@ GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of fa
              "the policy's commanded motion departs from the expert's).")
 RELEASE_HOLDING_HELP = ("The discrepancy gate hands back as soon as the policy agrees, even mid-grasp or mid-carry "
                         "(default: only at a rest point, no gripper holding).")
+RELEASE_SUBTASK_HELP = ("The discrepancy gate hands back once the sub-task it took over in is finished, agreeing "
+                        "or not: a grasp once every arm at work carries, a carry once both grippers are empty.")
 GATE_NEAR_HELP = ("m; > 0: the discrepancy gate weighs an arm's departure by how close the expert's arm is to "
                   "what it heads for (in full at the corner it grasps or lays, less in free space); 0: off.")
 GATE_LAG_HELP = ("s; > 0: the discrepancy gate lets the policy run this far behind or ahead of the expert on the "
@@ -239,6 +241,7 @@ def collect(
     threshold: Annotated[float | None, typer.Option(help="The discrepancy gate's threshold, m (default: the "
                                                     "calibration beside round 0's checkpoint, else 0.05).")] = None,
     gate_release_holding: Annotated[bool, typer.Option(help=RELEASE_HOLDING_HELP)] = False,
+    gate_release_subtask: Annotated[bool, typer.Option(help=RELEASE_SUBTASK_HELP)] = False,
     gate_near: Annotated[float | None, typer.Option(help=GATE_NEAR_HELP + " Default: the calibration's, else 0.")]
     = None,
     gate_lag: Annotated[float | None, typer.Option(help=GATE_LAG_HELP + " Default: the calibration's, else 0.")]
@@ -272,7 +275,8 @@ def collect(
     threshold = float(found.get("threshold", DiscrepancyConfig.threshold)) if threshold is None else threshold
     near = float(found.get("near", DiscrepancyConfig.near)) if gate_near is None else gate_near
     lag = float(found.get("lag", DiscrepancyConfig.lag)) if gate_lag is None else gate_lag
-    discrepancy = DiscrepancyConfig(threshold=threshold, near=near, lag=lag, release_holding=gate_release_holding)
+    discrepancy = DiscrepancyConfig(threshold=threshold, near=near, lag=lag, release_holding=gate_release_holding,
+                                    release_subtask=gate_release_subtask)
     from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
 
     with Progress(disable=as_json) as bar:
@@ -557,6 +561,7 @@ def experiment(
                                                 "the joint targets last sent, an arm whose watched command ran "
                                                 "further than this starting afresh (0: off).")] = 0.0,
     gate_release_holding: Annotated[bool, typer.Option(help=RELEASE_HOLDING_HELP)] = False,
+    gate_release_subtask: Annotated[bool, typer.Option(help=RELEASE_SUBTASK_HELP)] = False,
     gate_near: Annotated[float, typer.Option(help=GATE_NEAR_HELP)] = 0.0,
     gate_lag: Annotated[float, typer.Option(help=GATE_LAG_HELP)] = 0.0,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
@@ -581,7 +586,8 @@ def experiment(
                            image_size=_image_size(image_size), time_limit=time_limit, preset=preset, gate=gate,
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
                            gate_gripper_scale=gate_gripper_scale, hands_resync=hands_resync,
-                           gate_release_holding=gate_release_holding, gate_near=gate_near, gate_lag=gate_lag,
+                           gate_release_holding=gate_release_holding, gate_release_subtask=gate_release_subtask,
+                           gate_near=gate_near, gate_lag=gate_lag,
                            round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds

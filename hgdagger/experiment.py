@@ -77,6 +77,7 @@ class ExperimentConfig:
     gate_quantile: float = 0.95  # the threshold is this quantile of round 0's discrepancy on its own folds
     gate_gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (DiscrepancyConfig)
     gate_release_holding: bool = False  # the discrepancy gate hands back mid-carry too (DiscrepancyConfig)
+    gate_release_subtask: bool = False  # the discrepancy gate hands back once the sub-task taken over in is done
     gate_near: float = 0.0  # m; > 0: the discrepancy gate weighs departures by the aim's nearness (DiscrepancyConfig)
     gate_lag: float = 0.0  # s; > 0: the discrepancy gate lets the policy run this far behind or ahead on the same path
     hands_resync: float = 0.0  # m; > 0: the operator's hands resynchronise at a takeover (GatingConfig.resync)
@@ -323,7 +324,8 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
 
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
     gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale,
-                             release_holding=cfg.gate_release_holding, near=cfg.gate_near, lag=cfg.gate_lag)
+                             release_holding=cfg.gate_release_holding, release_subtask=cfg.gate_release_subtask,
+                             near=cfg.gate_near, lag=cfg.gate_lag)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
     measured = (found.get("rule"), found.get("quantile"), found.get("gripper_scale"),

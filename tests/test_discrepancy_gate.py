@@ -181,6 +181,30 @@ def test_with_release_holding_an_agreeing_policy_is_handed_back_mid_fold(scene):
     assert anywhere[0][2] != [None, None] and folded
 
 
+def first_release(scene, gate: DiscrepancyConfig) -> tuple[str, list, float] | None:
+    """A policy drifting for good (it never agrees) under the discrepancy gate: the first hand-back's reason,
+    what the grippers held then and the fold's progress; None if the operator kept control to the end."""
+    operator = simulated_operator("discrepancy", CONFIG, discrepancy=gate)
+    session = Session(scene, Drifting(), operator, seed=3)
+    while not session.results:
+        decision = operator.decide(scene, session.last_info, session.gate)
+        if decision == "take_over":
+            session.take_over()
+        elif decision == "release":
+            return operator.reason, [scene.held(a) for a in ("left", "right")], scene.outcome().progress
+        operator.before_tick(scene, session.gate, session.policy)
+        session.tick()
+        operator.after_tick(session.last_action, session.gate)
+    return None
+
+
+def test_with_release_subtask_a_grasp_taken_over_is_handed_back_once_both_arms_carry(scene):
+    reason, held, progress = first_release(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True))
+    assert reason == "sub-task done"
+    assert None not in held and progress < 0.5  # the grasp is done, the carry barely begun
+    assert first_release(scene, DiscrepancyConfig(threshold=0.03)) is None  # otherwise: the takeover to the end
+
+
 def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():
     fk = PinchPoints(CONFIG)
     assert discrepancy(fk, HOME, HOME, 0.1) == 0.0

@@ -21,7 +21,9 @@ that differs but heads for the same corner is no reason to step in). The gripper
   mid-carry too (a one-stage fold has no rest point between the grasp and the end, so an operator who waits
   for one keeps nearly every takeover to the end). Measured, that doubled the hand-backs but left the
   intervention rate as it was, and no round folded significantly better (docs/benchmarks.md): it is off by
-  default.
+  default. With `release_subtask`, the operator hands back once the sub-task it took over in is finished,
+  agreeing or not: a grasp once every arm at work carries its keypoint, a carry once both grippers are empty
+  (a correction, not the rest of the episode; the gate takes over again if the policy departs again).
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
@@ -42,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hgdagger.errors import UsageError
-from hgdagger.experts.folding import FoldingExpert
+from hgdagger.experts.folding import CARRY_PHASES, FoldingExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
 from hgdagger.scene.config import SceneConfig
@@ -62,6 +64,7 @@ class DiscrepancyConfig:
     gripper_scale: float = 0.1  # m of discrepancy per unit of gripper opening (fully open vs shut: 10 cm)
     quantile: float = 0.95
     release_holding: bool = False  # hand back once the policy agrees even with a gripper holding (LazyDAgger's rule)
+    release_subtask: bool = False  # hand back once the sub-task taken over in (a grasp, a carry) is finished
     near: float = 0.0  # m; > 0: a pinch point's departure counts less the further the expert's is from its aim
     lag: float = 0.0  # s; > 0: a policy this far behind or ahead of the expert on the same path has not departed
 
@@ -149,6 +152,7 @@ class DiscrepancyOperator(ScriptedOperator):
     def take_control(self, scene: FoldingScene) -> None:
         super().take_control(scene)
         self._window_start, self._window_max, self._agreed = scene.t, 0.0, False
+        self._carry_taken = self._carrying(scene)  # the sub-task taken over in: a carry, else a grasp
         self._proposal, self._policy_restart = None, True
         self.meter.reset()
 
@@ -200,7 +204,17 @@ class DiscrepancyOperator(ScriptedOperator):
         at_rest = self.hands_free(scene)
         if in_control >= cfg.min_control - 1e-9 and self._agreed and (at_rest or self.gate.release_holding):
             return "policy agrees"
+        if in_control >= cfg.min_control - 1e-9 and self.gate.release_subtask and \
+                (at_rest if self._carry_taken else self._carrying(scene)):
+            return "sub-task done"
         return "time in control" if at_rest and in_control >= cfg.max_control - 1e-9 else None
+
+
+    def _carrying(self, scene: FoldingScene) -> bool:
+        """Whether every arm the hands work with (a fold or a restore) carries what it grasped, and one does."""
+        working = [a for a, st in self.expert.arms.items() if st.job in ("fold", "restore")]
+        return bool(working) and all(self.expert.arms[a].phase in CARRY_PHASES and scene.held(a) is not None
+                                     for a in working)
 
 
 CALIBRATION = "episode max held"  # the rule calibrate_threshold follows (a kept calibration names its rule)
