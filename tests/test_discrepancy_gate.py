@@ -199,10 +199,12 @@ def first_release(scene, gate: DiscrepancyConfig) -> tuple[str, list, float] | N
 
 
 def test_with_release_subtask_a_grasp_taken_over_is_handed_back_once_both_arms_carry(scene):
-    reason, held, progress = first_release(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True))
-    assert reason == "sub-task done"
-    assert None not in held and progress < 0.5  # the grasp is done, the carry barely begun
-    assert first_release(scene, DiscrepancyConfig(threshold=0.03)) is None  # otherwise: the takeover to the end
+    at_rest, _ = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03))
+    subtask, folded = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True))
+    reason, t, held = subtask[0]
+    assert reason == "sub-task done" and None not in held and t < at_rest[0][1] and folded
+    # A policy whose plans would be taken over at once is not handed the carry: the takeover runs to the end.
+    assert first_release(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True)) is None
 
 
 def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():

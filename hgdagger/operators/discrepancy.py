@@ -116,7 +116,7 @@ class DiscrepancyMeter:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the recent commands (the streams compared change: a takeover, a hand-back, a new episode)."""
+        """Forget the recent commands (the streams compared change: a takeover, a new episode)."""
         self._a: deque[np.ndarray] = deque(maxlen=self.window)
         self._b: deque[np.ndarray] = deque(maxlen=self.window)
 
@@ -144,14 +144,15 @@ class DiscrepancyOperator(ScriptedOperator):
         super().start_episode()
         self._proposal: np.ndarray | None = None
         self._above_since: float | None = None
-        self._window_start, self._window_max, self._agreed = 0.0, 0.0, False
+        self._window_start, self._window_max, self._plan_gap = 0.0, 0.0, np.inf
         self.last = 0.0  # the latest tick's discrepancy
         self.meter.reset()
         self._t = 0.0
 
     def take_control(self, scene: FoldingScene) -> None:
         super().take_control(scene)
-        self._window_start, self._window_max, self._agreed = scene.t, 0.0, False
+        # _plan_gap: the largest discrepancy of the policy's plans over the last whole window (inf before one)
+        self._window_start, self._window_max, self._plan_gap = scene.t, 0.0, np.inf
         self._carry_taken = self._carrying(scene)  # the sub-task taken over in: a carry, else a grasp
         self._proposal, self._policy_restart = None, True
         self.meter.reset()
@@ -159,7 +160,8 @@ class DiscrepancyOperator(ScriptedOperator):
     def release(self) -> None:
         super().release()
         self._above_since = None
-        self.meter.reset()
+        # The meter keeps its history: the expert's commands go on from the hands' to the fresh shadow's, the
+        # policy's from its plans to its actions, so a policy handed back a little behind is not taken over at once.
 
     # -- watching --------------------------------------------------------------------------------------------
     def before_tick(self, scene: FoldingScene, gate: bool, policy) -> None:
@@ -185,7 +187,7 @@ class DiscrepancyOperator(ScriptedOperator):
         if gate:
             self._window_max = max(self._window_max, d)
             if self._t - self._window_start >= self.gate.persist - 1e-9:  # a window of the policy's plan ends
-                self._agreed = self._window_max < self.gate.release_ratio * self.gate.threshold
+                self._plan_gap = self._window_max
                 self._window_start, self._window_max, self._policy_restart = self._t, 0.0, True
         elif d > self.gate.threshold:
             self._above_since = self._t if self._above_since is None else self._above_since
@@ -202,13 +204,17 @@ class DiscrepancyOperator(ScriptedOperator):
     def _release_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
         cfg, in_control = self.config, scene.t - self._control_since
         at_rest = self.hands_free(scene)
-        if in_control >= cfg.min_control - 1e-9 and self._agreed and (at_rest or self.gate.release_holding):
+        if in_control < cfg.min_control - 1e-9:
+            return None
+        if self._plan_gap < self.gate.release_ratio * self.gate.threshold and (at_rest or self.gate.release_holding):
             return "policy agrees"
-        if in_control >= cfg.min_control - 1e-9 and self.gate.release_subtask and \
-                (at_rest if self._carry_taken else self._carrying(scene)):
+        # At a sub-task's end, a policy whose plans would not be taken over at once, on a cloth the failure rules
+        # would leave alone.
+        drift = info.outcome.drift if info is not None else 0.0
+        if self.gate.release_subtask and (at_rest if self._carry_taken else self._carrying(scene)) and \
+                self._plan_gap < self.gate.threshold and drift <= cfg.drift_limit:
             return "sub-task done"
         return "time in control" if at_rest and in_control >= cfg.max_control - 1e-9 else None
-
 
     def _carrying(self, scene: FoldingScene) -> bool:
         """Whether every arm the hands work with (a fold or a restore) carries what it grasped, and one does."""
