@@ -28,8 +28,9 @@ GATE_HELP = ("When the simulated operator steps in: 'failure' (on evidence of fa
              "the policy's commanded motion departs from the expert's).")
 RELEASE_HOLDING_HELP = ("The discrepancy gate hands back as soon as the policy agrees, even mid-grasp or mid-carry "
                         "(default: only at a rest point, no gripper holding).")
-RELEASE_SUBTASK_HELP = ("The discrepancy gate hands back once the sub-task it took over in is finished, agreeing "
-                        "or not: a grasp once every arm at work carries, a carry once both grippers are empty.")
+RELEASE_SUBTASK_HELP = ("The discrepancy gate hands back once the sub-task it took over in is finished (a grasp "
+                        "once every arm at work carries, a carry once both grippers are empty) and the policy's "
+                        "plans stay within the threshold.")
 GATE_NEAR_HELP = ("m; > 0: the discrepancy gate weighs an arm's departure by how close the expert's arm is to "
                   "what it heads for (in full at the corner it grasps or lays, less in free space); 0: off.")
 GATE_LAG_HELP = ("s; > 0: the discrepancy gate lets the policy run this far behind or ahead of the expert on the "

@@ -21,9 +21,11 @@ that differs but heads for the same corner is no reason to step in). The gripper
   mid-carry too (a one-stage fold has no rest point between the grasp and the end, so an operator who waits
   for one keeps nearly every takeover to the end). Measured, that doubled the hand-backs but left the
   intervention rate as it was, and no round folded significantly better (docs/benchmarks.md): it is off by
-  default. With `release_subtask`, the operator hands back once the sub-task it took over in is finished,
-  agreeing or not: a grasp once every arm at work carries its keypoint, a carry once both grippers are empty
-  (a correction, not the rest of the episode; the gate takes over again if the policy departs again).
+  default. With `release_subtask`, the operator hands back once the sub-task it took over in is finished: a
+  grasp once every arm at work carries its keypoint, a carry once both grippers are empty (a correction, not
+  the rest of the episode). It does not wait for the policy to agree; its plans of the last window need only
+  stay within the threshold itself (handed back beyond it, a policy was taken over again 0.2 s later), and the
+  cloth within the failure rules' drift limit.
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
