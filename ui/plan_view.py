@@ -77,5 +77,7 @@ class PlanView:
             draws_visible = visible and self.spread is not None
             if self.spread_handles[arm].visible != draws_visible:
                 self.spread_handles[arm].visible = draws_visible
-        if not visible and self.readout.content:
-            self.readout.content = ""
+        # Hidden, not emptied: an emptied markdown was seen to stay on the page with its last text.
+        readout_visible = visible and self.spread is not None
+        if self.readout.visible != readout_visible:
+            self.readout.visible = readout_visible
