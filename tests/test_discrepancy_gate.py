@@ -155,11 +155,11 @@ def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_p
     assert releases[0][0] == "policy agrees" and folded
 
 
-def releases_of_a_recovering_policy(scene, gate: DiscrepancyConfig) -> tuple[list, bool]:
-    """A policy that drifts for a second, then plans as the expert does, under the discrepancy gate: each
-    hand-back's reason, time and what the grippers held then, and whether the episode folded."""
+def releases_of_a_recovering_policy(scene, gate: DiscrepancyConfig, policy=None) -> tuple[list, bool]:
+    """A policy (by default one that drifts for a second, then plans as the expert does) under the discrepancy
+    gate: each hand-back's reason, time and what the grippers held then, and whether the episode folded."""
     operator = simulated_operator("discrepancy", CONFIG, discrepancy=gate)
-    session = Session(scene, Drifting(until=1.4), operator, seed=3)
+    session = Session(scene, policy or Drifting(until=1.4), operator, seed=3)
     releases = []
     while not session.results:
         decision = operator.decide(scene, session.last_info, session.gate)
@@ -181,30 +181,15 @@ def test_with_release_holding_an_agreeing_policy_is_handed_back_mid_fold(scene):
     assert anywhere[0][2] != [None, None] and folded
 
 
-def first_release(scene, gate: DiscrepancyConfig) -> tuple[str, list, float] | None:
-    """A policy drifting for good (it never agrees) under the discrepancy gate: the first hand-back's reason,
-    what the grippers held then and the fold's progress; None if the operator kept control to the end."""
-    operator = simulated_operator("discrepancy", CONFIG, discrepancy=gate)
-    session = Session(scene, Drifting(), operator, seed=3)
-    while not session.results:
-        decision = operator.decide(scene, session.last_info, session.gate)
-        if decision == "take_over":
-            session.take_over()
-        elif decision == "release":
-            return operator.reason, [scene.held(a) for a in ("left", "right")], scene.outcome().progress
-        operator.before_tick(scene, session.gate, session.policy)
-        session.tick()
-        operator.after_tick(session.last_action, session.gate)
-    return None
-
-
 def test_with_release_subtask_a_grasp_taken_over_is_handed_back_once_both_arms_carry(scene):
     at_rest, _ = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03))
     subtask, folded = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True))
     reason, t, held = subtask[0]
     assert reason == "sub-task done" and None not in held and t < at_rest[0][1] and folded
     # A policy whose plans would be taken over at once is not handed the carry: the takeover runs to the end.
-    assert first_release(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True)) is None
+    never, _ = releases_of_a_recovering_policy(scene, DiscrepancyConfig(threshold=0.03, release_subtask=True),
+                                               Drifting())
+    assert never == []
 
 
 def test_discrepancy_is_the_pinch_point_distance_plus_the_gripper_term():

@@ -71,13 +71,12 @@ class PlanView:
                                         ", ".join(f"{arm} {100 * d:.1f} cm" for arm, d in self.spread.items()))
             self.redrawn += 1
         visible = shown and bool(self.paths)
+        draws_visible = visible and self.spread is not None
         for arm, handle in self.handles.items():
             if handle.visible != visible:
                 handle.visible = visible
-            draws_visible = visible and self.spread is not None
             if self.spread_handles[arm].visible != draws_visible:
                 self.spread_handles[arm].visible = draws_visible
         # Hidden, not emptied: an emptied markdown was seen to stay on the page with its last text.
-        readout_visible = visible and self.spread is not None
-        if self.readout.visible != readout_visible:
-            self.readout.visible = readout_visible
+        if self.readout.visible != draws_visible:
+            self.readout.visible = draws_visible
