@@ -35,6 +35,8 @@ GATE_NEAR_HELP = ("m; > 0: the discrepancy gate weighs an arm's departure by how
                   "what it heads for (in full at the corner it grasps or lays, less in free space); 0: off.")
 GATE_LAG_HELP = ("s; > 0: the discrepancy gate lets the policy run this far behind or ahead of the expert on the "
                  "same path (a slower reach is no departure); 0: off.")
+EARLY_RELEASE_HELP = ("m; > 0: the discrepancy gate also takes over when the policy's plan lets go of a corner this "
+                      "far or further from where the expert would lay it (e.g. 0.02); 0: off.")
 PRESET_HELP = ("Policy preset: 'tiny' (the image lane), 'state' (the low-dimensional lane; renders no camera) or "
                "'state-wide' (that lane at the tiny width).")
 BALANCE_HELP = "Draw every task's frames together as often as any other task's, whatever their counts."
@@ -247,6 +249,7 @@ def collect(
     = None,
     gate_lag: Annotated[float | None, typer.Option(help=GATE_LAG_HELP + " Default: the calibration's, else 0.")]
     = None,
+    gate_early_release: Annotated[float, typer.Option(help=EARLY_RELEASE_HELP)] = 0.0,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """The gated session without a browser: the simulated operator takes over when the policy goes wrong."""
@@ -277,7 +280,7 @@ def collect(
     near = float(found.get("near", DiscrepancyConfig.near)) if gate_near is None else gate_near
     lag = float(found.get("lag", DiscrepancyConfig.lag)) if gate_lag is None else gate_lag
     discrepancy = DiscrepancyConfig(threshold=threshold, near=near, lag=lag, release_holding=gate_release_holding,
-                                    release_subtask=gate_release_subtask)
+                                    release_subtask=gate_release_subtask, early_release=gate_early_release)
     from hgdagger.collect import collect as run  # imports torch (seconds): only once the input is checked
 
     with Progress(disable=as_json) as bar:
@@ -565,6 +568,7 @@ def experiment(
     gate_release_subtask: Annotated[bool, typer.Option(help=RELEASE_SUBTASK_HELP)] = False,
     gate_near: Annotated[float, typer.Option(help=GATE_NEAR_HELP)] = 0.0,
     gate_lag: Annotated[float, typer.Option(help=GATE_LAG_HELP)] = 0.0,
+    gate_early_release: Annotated[float, typer.Option(help=EARLY_RELEASE_HELP)] = 0.0,
     chain: Annotated[int | None, typer.Option(min=0, help="Run only chain K of a several-chain experiment (chains "
                                               "run side by side; `hgdagger report` joins them).")] = None,
     round0_from: Annotated[str | None, typer.Option(help="Start from another experiment's round 0 (its "
@@ -588,7 +592,7 @@ def experiment(
                            calibration_episodes=calibration_episodes, gate_quantile=gate_quantile,
                            gate_gripper_scale=gate_gripper_scale, hands_resync=hands_resync,
                            gate_release_holding=gate_release_holding, gate_release_subtask=gate_release_subtask,
-                           gate_near=gate_near, gate_lag=gate_lag,
+                           gate_near=gate_near, gate_lag=gate_lag, gate_early_release=gate_early_release,
                            round0_from=None if round0_from is None else dataset_path(round0_from))
     say = (lambda m: print(m, file=sys.stderr)) if as_json else print
     if chain is not None:  # one chain of several, into <dataset>-chain<K>, with that chain's seeds

@@ -80,6 +80,7 @@ class ExperimentConfig:
     gate_release_subtask: bool = False  # the discrepancy gate hands back once the sub-task taken over in is done
     gate_near: float = 0.0  # m; > 0: the discrepancy gate weighs departures by the aim's nearness (DiscrepancyConfig)
     gate_lag: float = 0.0  # s; > 0: the discrepancy gate lets the policy run this far behind or ahead on the same path
+    gate_early_release: float = 0.0  # m; > 0: the discrepancy gate takes over a plan letting go this far short
     hands_resync: float = 0.0  # m; > 0: the operator's hands resynchronise at a takeover (GatingConfig.resync)
     chain: int = 0  # which of several independent chains this is: its seeds are its own (CHAIN_SEEDS apart)
     tasks: tuple[str, ...] = ("towel",)  # several: mixed in every round, seed by seed (record_demos, collect)
@@ -91,9 +92,10 @@ class ExperimentConfig:
         bad = [name for name in counts if getattr(self, name) < 1]
         if bad:
             raise UsageError(f"experiment: {', '.join(bad)} must be at least 1.")
-        if self.gate_gripper_scale <= 0 or min(self.hands_resync, self.gate_near, self.gate_lag) < 0:
-            raise UsageError("experiment: --gate-gripper-scale must be positive, --hands-resync, --gate-near and "
-                             "--gate-lag 0 or more.")
+        if self.gate_gripper_scale <= 0 or min(self.hands_resync, self.gate_near, self.gate_lag,
+                                                self.gate_early_release) < 0:
+            raise UsageError("experiment: --gate-gripper-scale must be positive, --hands-resync, --gate-near, "
+                             "--gate-lag and --gate-early-release 0 or more.")
         if not 0 < self.gate_quantile < 1:
             raise UsageError(f"--gate-quantile {self.gate_quantile:g} is outside (0, 1); give e.g. 0.95 or 0.99.")
         if self.intervention_weight <= 0 or self.failed_weight < 0 or min(self.seed, self.eval_seed) < 0:
@@ -325,7 +327,7 @@ def _gate_threshold(cfg: ExperimentConfig, scene: SceneConfig, log: PhaseLog, sa
     kept = round_checkpoint(cfg.dataset, 0) / "gate.json"
     gate = DiscrepancyConfig(quantile=cfg.gate_quantile, gripper_scale=cfg.gate_gripper_scale,
                              release_holding=cfg.gate_release_holding, release_subtask=cfg.gate_release_subtask,
-                             near=cfg.gate_near, lag=cfg.gate_lag)
+                             near=cfg.gate_near, lag=cfg.gate_lag, early_release=cfg.gate_early_release)
     # A calibration copied with another experiment's round 0 is kept only if it measured the same way.
     found = read_json(kept, "gate calibration") if kept.exists() else {}
     measured = (found.get("rule"), found.get("quantile"), found.get("gripper_scale"),

@@ -6,6 +6,7 @@ import pytest
 
 from hgdagger.collect import drive, simulated_operator
 from hgdagger.errors import UsageError
+from hgdagger.executor import ChunkExecutor, simulated_policy
 from hgdagger.experts import FoldingExpert
 from hgdagger.experts.noisy import NoisyExpert
 from hgdagger.kinematics import PinchPoints
@@ -61,9 +62,10 @@ class Detour(Drifting):
 
 
 def first_takeover(scene, policy, gate: str, threshold: float = 0.03, near: float = 0.0,
-                   lag: float = 0.0) -> tuple[float | None, str]:
+                   lag: float = 0.0, early_release: float = 0.0) -> tuple[float | None, str]:
     """When and why the gate first takes over (None: never, to the episode's end)."""
-    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold, near=near, lag=lag))
+    operator = simulated_operator(gate, CONFIG, discrepancy=DiscrepancyConfig(threshold=threshold, near=near, lag=lag,
+                                                                              early_release=early_release))
     session = Session(scene, policy, operator, seed=3)
     while not session.gate and not session.results:
         decision = operator.decide(scene, session.last_info, session.gate)
@@ -140,6 +142,64 @@ def test_with_a_lag_a_policy_behind_on_the_expert_path_has_not_departed_and_a_dr
     assert reason == "discrepancy" and backstop != "discrepancy" and later > early, (early, later, backstop)
     at, reason = first_takeover(scene, Drifting(), "discrepancy", lag=0.5)
     assert reason == "discrepancy" and at < 2.0
+
+
+class LetsGoShort:
+    """The expert's episode from seed 3, replayed through a real chunk executor (sync, 10 actions committed),
+    except that from `cut` s before the expert let go it holds its joints and opens both grippers: a plan that
+    lets go short, there to be read before it is executed."""
+
+    name = "lets-go-short"
+
+    def __init__(self, scene, cut: float) -> None:
+        expert, hz = FoldingExpert(scene_config=CONFIG), CONFIG.control_hz
+        scene.reset(3)
+        expert.reset(scene)
+        actions = []
+        while not scene.step(a := expert.action(scene)).done:
+            actions.append(a)
+        grippers = list(GRIPPER_INDEX.values())
+        shut = next(k for k, a in enumerate(actions) if a[grippers].max() < 0.3)
+        self.open_at = next(k for k in range(shut, len(actions)) if actions[k][grippers].max() > 0.5) / hz
+        k = int(round((self.open_at - cut) * hz))
+        self.lets_go_at = k / hz
+        held = actions[k].copy()
+        held[grippers] = 1.0
+        self.actions = np.array(actions[:k] + [held])  # held to the end
+
+    def reset(self, scene: FoldingScene) -> None:
+        hz = scene.config.control_hz
+        follow = simulated_policy(lambda t: self.actions[min(int(round(t * hz)), len(self.actions) - 1)], 30, hz, (0.0, 0.0), 0.0, seed=0)
+        self.executor = ChunkExecutor(follow, "sync", 30, *scene.action_limits(), replan_every=5, hz=hz, commit=10)
+        self.executor.reset()
+
+    def action(self, scene: FoldingScene, observe=None) -> np.ndarray:
+        return self.executor.step(lambda: scene.t)
+
+
+def test_with_early_release_the_gate_takes_over_a_plan_that_lets_go_short_before_it_opens(scene):
+    # The expert's corners, 0.6 s before it lets go, are still on their way (centimetres short): the policy's
+    # plan opens there. The discrepancy alone sees it only once the grippers have opened (the watching expert
+    # follows them), too late; reading the plan, the gate takes over before the open, and its hands fold.
+    policy = LetsGoShort(scene, cut=0.6)
+    at, reason = first_takeover(scene, policy, "discrepancy", threshold=1.0, early_release=0.02)
+    assert reason == "early release" and policy.lets_go_at - 0.1 < at < policy.lets_go_at, (at, policy.lets_go_at)
+    late, backstop = first_takeover(scene, policy, "discrepancy", threshold=1.0)
+    assert backstop != "early release" and (late is None or late > policy.lets_go_at)
+    operator = simulated_operator("discrepancy", CONFIG, discrepancy=DiscrepancyConfig(threshold=1.0,
+                                                                                         early_release=0.02))
+    rescued = drive(Session(scene, policy, operator, seed=3), operator, 1)[0]
+    assert rescued["takeovers"][0] == "early release" and rescued["success"], rescued
+    # Left alone (no gate), the same plan does not fold.
+    scene.reset(3)
+    policy.reset(scene)
+    while not (info := scene.step(policy.action(scene))).done:
+        pass
+    assert not info.outcome.success
+    # Within the tolerance the corner is near enough its place: with 10 cm, the same plan is no early release.
+    assert first_takeover(scene, policy, "discrepancy", threshold=1.0, early_release=0.1)[1] != "early release"
+    with pytest.raises(UsageError, match="early_release"):
+        DiscrepancyConfig(early_release=-0.01)
 
 
 def test_the_discrepancy_gate_leaves_the_expert_alone_and_hands_back_at_a_rest_point(scene):

@@ -26,6 +26,13 @@ that differs but heads for the same corner is no reason to step in). The gripper
   the rest of the episode). It does not wait for the policy to agree; its plans of the last window need only
   stay within the threshold itself (handed back beyond it, a policy was taken over again 0.2 s later), and the
   cloth within the failure rules' drift limit.
+- With `early_release` > 0, the operator also reads the policy's plan (its executor's next `LOOK_AHEAD` s, the
+  plan the UI draws) and takes over at once (reason "early release") when it opens a gripper that carries a
+  corner further than `early_release` (in xy) from where the watching expert would lay it, while that expert
+  would still hold it (its arm in "arc" or "settle"). A person sees the arm about to let go short; the
+  discrepancy cannot show it in time, since the watching expert follows the real grippers and agrees with an
+  opening gripper one tick after it opens (the grasp lets go at once). Measured on a round-0 state policy, 16 of
+  its 21 failed folds opened with a corner 2.5 cm or more off, 5 of its 29 folds did (docs/dagger.md).
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
@@ -50,10 +57,13 @@ from hgdagger.experts.folding import CARRY_PHASES, FoldingExpert
 from hgdagger.kinematics import PinchPoints
 from hgdagger.operators.scripted import GatingConfig, ScriptedOperator
 from hgdagger.scene.config import SceneConfig
+from hgdagger.scene.grasp import RELEASE_OPENING
 from hgdagger.scene.observation import GRIPPER_INDEX
 from hgdagger.scene.sim import FoldingScene, StepInfo, task_scenes
 
 GATES = ("failure", "discrepancy")
+LOOK_AHEAD = 0.1  # s of the policy's plan the early-release rule reads: over a tick, so it acts before the open
+HOLDING = CARRY_PHASES[:2]  # the carry's phases in which the expert still holds its corner
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -69,12 +79,14 @@ class DiscrepancyConfig:
     release_subtask: bool = False  # hand back once the sub-task taken over in (a grasp, a carry) is finished
     near: float = 0.0  # m; > 0: a pinch point's departure counts less the further the expert's is from its aim
     lag: float = 0.0  # s; > 0: a policy this far behind or ahead of the expert on the same path has not departed
+    early_release: float = 0.0  # m; > 0: take over when the plan lets go of a corner this far from its place
 
     def __post_init__(self) -> None:
         if min(self.threshold, self.persist, self.gripper_scale) <= 0:
             raise UsageError("discrepancy gate: threshold, persist and gripper_scale must be positive.")
-        if self.near < 0 or self.lag < 0:
-            raise UsageError("discrepancy gate: near (a distance) and lag (a time) are 0 (off) or more.")
+        if min(self.near, self.lag, self.early_release) < 0:
+            raise UsageError("discrepancy gate: near and early_release (distances) and lag (a time) are 0 (off) "
+                             "or more.")
         if not 0 < self.release_ratio < 1 or not 0 < self.quantile < 1:
             raise UsageError("discrepancy gate: release_ratio and quantile must be in (0, 1).")
 
@@ -149,14 +161,14 @@ class DiscrepancyOperator(ScriptedOperator):
         self._window_start, self._window_max, self._plan_gap = 0.0, 0.0, np.inf
         self.last = 0.0  # the latest tick's discrepancy
         self.meter.reset()
-        self._t = 0.0
+        self._t, self._short = 0.0, False
 
     def take_control(self, scene: FoldingScene) -> None:
         super().take_control(scene)
         # _plan_gap: the largest discrepancy of the policy's plans over the last whole window (inf before one)
         self._window_start, self._window_max, self._plan_gap = scene.t, 0.0, np.inf
         self._carry_taken = self._carrying(scene)  # the sub-task taken over in: a carry, else a grasp
-        self._proposal, self._policy_restart = None, True
+        self._proposal, self._policy_restart, self._short = None, True, False
         self.meter.reset()
 
     def release(self) -> None:
@@ -175,6 +187,25 @@ class DiscrepancyOperator(ScriptedOperator):
             self._proposal = policy.action(scene)
             return
         super().before_tick(scene, gate, policy)
+        self._short = self._lets_go_short(scene, policy)
+
+    def _lets_go_short(self, scene: FoldingScene, policy) -> bool:
+        """Whether the policy's plan opens, within LOOK_AHEAD s, a gripper carrying a corner further than
+        `early_release` from where the watching expert would lay it, while that expert would still hold it."""
+        executor = getattr(policy, "executor", None)  # a chunk policy's, whose plan the UI draws
+        if self.gate.early_release <= 0 or executor is None or self.shadow_action is None:
+            return False
+        plan = executor.plan(int(round(LOOK_AHEAD * scene.config.control_hz)) + 1)
+        if plan is None or not len(plan):
+            return False
+        verts = scene.cloth()
+        for arm, i in GRIPPER_INDEX.items():
+            held, st = scene.held(arm), self.shadow.arms.get(arm)
+            if held is None or st is None or st.phase not in HOLDING or plan[:, i].max() <= RELEASE_OPENING:
+                continue
+            if np.linalg.norm(verts[held, :2] - self.shadow.aims[arm][:2]) > self.gate.early_release:
+                return True
+        return False
 
     def _runs_shadow(self) -> bool:
         return True  # the gate compares the policy with it, whoever's hands take over
@@ -199,6 +230,8 @@ class DiscrepancyOperator(ScriptedOperator):
     # -- judging ---------------------------------------------------------------------------------------------
     def _takeover_reason(self, scene: FoldingScene, info: StepInfo | None) -> str | None:
         backstop = super()._takeover_reason(scene, info)
+        if self._short:
+            return "early release"
         if self._above_since is not None and scene.t - self._above_since >= self.gate.persist - 1e-9:
             return "discrepancy"
         return backstop
