@@ -31,8 +31,8 @@ that differs but heads for the same corner is no reason to step in). The gripper
   corner further than `early_release` (in xy) from where the watching expert would lay it, while that expert
   would still hold it (its arm in "arc" or "settle"). A person sees the arm about to let go short; the
   discrepancy cannot show it in time, since the watching expert follows the real grippers and agrees with an
-  opening gripper one tick after it opens (the grasp lets go at once). Measured on a round-0 state policy, 16 of
-  its 21 failed folds opened with a corner 2.5 cm or more off, 5 of its 29 folds did (docs/dagger.md).
+  opening gripper one tick after it opens (the grasp lets go at once). Measured on a round-0 state policy, 17 of
+  its 21 failed folds let go that way with 2 cm, 7 of its 29 folds did (docs/dagger.md).
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
