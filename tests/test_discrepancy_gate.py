@@ -160,8 +160,8 @@ class LetsGoShort:
             actions.append(a)
         grippers = list(GRIPPER_INDEX.values())
         shut = next(k for k, a in enumerate(actions) if a[grippers].max() < 0.3)
-        self.open_at = next(k for k in range(shut, len(actions)) if actions[k][grippers].max() > 0.5) / hz
-        k = int(round((self.open_at - cut) * hz))
+        open_at = next(k for k in range(shut, len(actions)) if actions[k][grippers].max() > 0.5) / hz
+        k = int(round((open_at - cut) * hz))
         self.lets_go_at = k / hz
         held = actions[k].copy()
         held[grippers] = 1.0
@@ -169,7 +169,11 @@ class LetsGoShort:
 
     def reset(self, scene: FoldingScene) -> None:
         hz = scene.config.control_hz
-        follow = simulated_policy(lambda t: self.actions[min(int(round(t * hz)), len(self.actions) - 1)], 30, hz, (0.0, 0.0), 0.0, seed=0)
+
+        def replay(t: float) -> np.ndarray:
+            return self.actions[min(int(round(t * hz)), len(self.actions) - 1)]
+
+        follow = simulated_policy(replay, 30, hz, (0.0, 0.0), 0.0, seed=0)
         self.executor = ChunkExecutor(follow, "sync", 30, *scene.action_limits(), replan_every=5, hz=hz, commit=10)
         self.executor.reset()
 
