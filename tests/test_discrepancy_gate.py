@@ -18,7 +18,9 @@ from hgdagger.operators.discrepancy import (
     discrepancy,
     held_max,
 )
+from hgdagger.operators.scripted import CLOSED
 from hgdagger.scene import FoldingScene, SceneConfig
+from hgdagger.scene.grasp import RELEASE_OPENING
 from hgdagger.scene.observation import GRIPPER_INDEX, HOME
 from hgdagger.session import Session
 
@@ -159,8 +161,8 @@ class LetsGoShort:
         while not scene.step(a := expert.action(scene)).done:
             actions.append(a)
         grippers = list(GRIPPER_INDEX.values())
-        shut = next(k for k, a in enumerate(actions) if a[grippers].max() < 0.3)
-        open_at = next(k for k in range(shut, len(actions)) if actions[k][grippers].max() > 0.5) / hz
+        shut = next(k for k, a in enumerate(actions) if a[grippers].max() < CLOSED)
+        open_at = next(k for k in range(shut, len(actions)) if actions[k][grippers].max() > RELEASE_OPENING) / hz
         k = int(round((open_at - cut) * hz))
         self.lets_go_at = k / hz
         held = actions[k].copy()

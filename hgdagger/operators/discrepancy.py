@@ -32,7 +32,7 @@ that differs but heads for the same corner is no reason to step in). The gripper
   would still hold it (its arm in "arc" or "settle"). A person sees the arm about to let go short; the
   discrepancy cannot show it in time, since the watching expert follows the real grippers and agrees with an
   opening gripper one tick after it opens (the grasp lets go at once). Measured on a round-0 state policy, 17 of
-  its 21 failed folds let go that way with 2 cm, 7 of its 29 folds did (docs/dagger.md).
+  its 21 failed folds let go that way, more than 2 cm short, and 7 of its 29 folds did (docs/dagger.md).
 
 The threshold is calibrated per chain, not tuned per run (`calibrate_threshold`): the round-0 policy drives
 alone from seeds it was never shown (`experiment` takes them beside the demonstrations'), and each episode's
@@ -168,7 +168,7 @@ class DiscrepancyOperator(ScriptedOperator):
         # _plan_gap: the largest discrepancy of the policy's plans over the last whole window (inf before one)
         self._window_start, self._window_max, self._plan_gap = scene.t, 0.0, np.inf
         self._carry_taken = self._carrying(scene)  # the sub-task taken over in: a carry, else a grasp
-        self._proposal, self._policy_restart, self._short = None, True, False
+        self._proposal, self._policy_restart = None, True
         self.meter.reset()
 
     def release(self) -> None:
@@ -193,17 +193,16 @@ class DiscrepancyOperator(ScriptedOperator):
         """Whether the policy's plan opens, within LOOK_AHEAD s, a gripper carrying a corner further than
         `early_release` from where the watching expert would lay it, while that expert would still hold it."""
         executor = getattr(policy, "executor", None)  # a chunk policy's, whose plan the UI draws
-        if self.gate.early_release <= 0 or executor is None or self.shadow_action is None:
+        if self.gate.early_release <= 0 or executor is None:
             return False
         plan = executor.plan(int(round(LOOK_AHEAD * scene.config.control_hz)) + 1)
-        if plan is None or not len(plan):
+        if plan is None:
             return False
-        verts = scene.cloth()
         for arm, i in GRIPPER_INDEX.items():
-            held, st = scene.held(arm), self.shadow.arms.get(arm)
-            if held is None or st is None or st.phase not in HOLDING or plan[:, i].max() <= RELEASE_OPENING:
+            held = scene.held(arm)
+            if held is None or self.shadow.arms[arm].phase not in HOLDING or plan[:, i].max() <= RELEASE_OPENING:
                 continue
-            if np.linalg.norm(verts[held, :2] - self.shadow.aims[arm][:2]) > self.gate.early_release:
+            if np.linalg.norm(scene.cloth()[held, :2] - self.shadow.aims[arm][:2]) > self.gate.early_release:
                 return True
         return False
 
