@@ -390,9 +390,10 @@ def train_cmd(
         result = train_on_rounds(path, chosen, out, preset=preset, steps=steps, batch_size=batch_size, lr=lr,
                                  parent=parent, resume=resume, draws=draws, balance_tasks=balance_tasks,
                                  progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
-    _emit(result, as_json, lambda r: print(f"trained {r['steps']} steps on {r['frames']} frames: loss "
-                                           f"{r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
-                                           f"checkpoint {r['checkpoint']}"))
+    _emit(result, as_json, lambda r: print(
+        f"trained {r['steps']} steps on {r['frames']} frames: loss {r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
+        f"checkpoint {r['checkpoint']}; flow loss per round (fixed draws): "
+        + ", ".join(f"round {n} {v:.3f}" for n, v in r["fit"].items())))
 
 
 @app.command()
@@ -449,10 +450,12 @@ def aggregate(
                      draws=draws, progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     if not first_rank:
         return
+    from hgdagger.report import fitted
+
     _emit(result, as_json, lambda r: print(
         f"round {r['round']}: sealed {r['sealed'] or 'nothing new'}; trained {r['steps']} steps on {r['frames']} "
         f"frames of rounds 0..{r['round']} (loss {r['first_loss']:.4f} -> {r['last_loss']:.4f}) from "
-        f"{r['parent'] or 'a fresh policy'}; checkpoint {r['checkpoint']}"))
+        f"{r['parent'] or 'a fresh policy'}; checkpoint {r['checkpoint']}; {fitted(r['fit'], r['round'])}"))
 
 
 @app.command()

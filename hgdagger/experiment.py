@@ -29,7 +29,7 @@ from hgdagger.errors import UsageError
 from hgdagger.evaluate import evaluate_checkpoint
 from hgdagger.operators.discrepancy import GATES, DiscrepancyConfig
 from hgdagger.operators.scripted import GatingConfig
-from hgdagger.report import baseline_report, report_conditions, round_report, write_report
+from hgdagger.report import baseline_report, fitted, report_conditions, round_report, write_report
 from hgdagger.rounds import (
     CONTINUE_LR,
     FRESH_LR,
@@ -413,10 +413,11 @@ def run_experiment(cfg: ExperimentConfig, say: Callable[[str], None] = print) ->
             else:
                 say(f"round {r}: aggregate rounds 0..{r}, {steps} steps")
                 with log.timed(r, "train"):
-                    aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
-                              from_scratch=cfg.rounds_from_scratch, intervention_weight=cfg.intervention_weight,
-                              failed_weight=cfg.failed_weight, draws=cfg.draws, seed=cfg.chain,
-                              balance_tasks=cfg.balance_tasks)
+                    trained = aggregate(path, r, preset=cfg.preset, steps=steps, batch_size=cfg.batch_size,
+                                        from_scratch=cfg.rounds_from_scratch,
+                                        intervention_weight=cfg.intervention_weight, failed_weight=cfg.failed_weight,
+                                        draws=cfg.draws, seed=cfg.chain, balance_tasks=cfg.balance_tasks)
+                say(f"round {r}: {fitted(trained['fit'], r)}")
         _evaluate(out, cfg, scene, log.timed(r, "eval"), say)
         if r == 0:
             gate = _gate_threshold(cfg, scene, log, say)

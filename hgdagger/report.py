@@ -143,6 +143,21 @@ AUTONOMOUS_FIELDS = ("autonomous_success", "autonomous_folded", "autonomous_ci",
                      "completion_time_s", "eval_episodes")
 
 
+def fit_of(fit: dict[str, float] | None, n: int) -> dict:
+    """A round-n checkpoint's flow loss on the demonstrations' frames and on round n's own (its lineage's `fit`,
+    training.fit_by_round; None where not measured; round 0's own frames are the demonstrations)."""
+    fit = fit or {}
+    return {"fit_demos": fit.get("0"), "fit_new": fit.get(str(n)) if n > 0 else None}
+
+
+def fitted(fit: dict[str, float] | None, n: int) -> str:
+    """`fit_of` in words, for the line a command prints once it has trained round n."""
+    f = fit_of(fit, n)
+    parts = [f"on the demonstrations {f['fit_demos']:.3f}"] if f["fit_demos"] is not None else []
+    parts += [f"on round {n}'s frames {f['fit_new']:.3f}"] if f["fit_new"] is not None else []
+    return f"flow loss {', '.join(parts)} (fixed draws)" if parts else "fit not measured"
+
+
 def round_report(path: Path, conditions: dict) -> list[dict]:
     """One row per round: its intervention metrics, the autonomous evaluation of its checkpoint on seeds it
     did not train on (the newest under `conditions`, from `report_conditions`), and from round 1 on that
@@ -158,12 +173,14 @@ def round_report(path: Path, conditions: dict) -> list[dict]:
         ckpt, ev = round_checkpoint(path, n), None
         row.update(checkpoint=None, autonomous_success=None, autonomous_folded=None, autonomous_ci=None,
                    completion_time_s=None, autonomous_progress=None, eval_episodes=None, eval_seed=None,
-                   eval_time_limit=None, train_steps=None, train_seconds=None, vs_round_0=None)
+                   eval_time_limit=None, train_steps=None, train_seconds=None, fit_demos=None, fit_new=None,
+                   vs_round_0=None)
         if (ckpt / "model.safetensors").exists():
             row["checkpoint"] = str(ckpt)
             if (ckpt / "lineage.json").exists():
                 lineage = read_json(ckpt / "lineage.json", "checkpoint lineage")
-                row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"))
+                row.update(train_steps=lineage.get("steps"), train_seconds=lineage.get("train_seconds"),
+                           **fit_of(lineage.get("fit"), n))
             ev = load_evaluation(ckpt, held_out=True, **conditions)
             if ev is not None:
                 row.update(**_autonomous_fields(ev), completion_time_s=ev["mean_completion_time"],
@@ -191,7 +208,7 @@ def baseline_report(path: Path, conditions: dict) -> dict | None:
     lineage, info = read_json(ckpt / "lineage.json", "checkpoint lineage"), Dataset.open(bc).info(0)
     return {"dataset": str(bc), "checkpoint": str(ckpt), "episodes": info.episodes, "frames": info.frames,
             "steps": lineage.get("steps"), "train_seconds": lineage.get("train_seconds"),
-            **_autonomous_fields(ev), "autonomous_progress": ev.get("mean_progress"),
+            **fit_of(lineage.get("fit"), 0), **_autonomous_fields(ev), "autonomous_progress": ev.get("mean_progress"),
             "completion_time_s": ev["mean_completion_time"], "eval_episodes": ev["episodes"], "eval_seed": ev["seed"],
             "eval_time_limit": ev.get("time_limit"), "vs_round_0": _against_round_0(path, ev),
             "tasks": evaluated_tasks(ev) if len(ev.get("tasks", {})) > 1 else None}
@@ -294,6 +311,7 @@ COLUMNS = [("round", "round", "{}"), ("episodes", "episodes", "{}"), ("frames", 
            ("autonomous_success", "autonomous success", SUCCESS_FORMAT),
            ("autonomous_progress", "fold progress", "{:.2f}"),
            ("completion_time_s", "completion (s)", "{:.1f}"),
+           ("fit_demos", "loss on demos", "{:.3f}"), ("fit_new", "loss on its frames", "{:.3f}"),
            ("train_seconds", "train (s)", "{:.0f}")]
 
 

@@ -1,10 +1,12 @@
-"""Train the policy on rounds of a dataset: normalisation statistics, the sampler as a batch stream, lineage.
+"""Train the policy on rounds of a dataset: normalisation statistics, the sampler as a batch stream, lineage,
+and how well the trained policy fits each round's frames (its `fit`, kept in the lineage).
 
-`hgdagger train` calls this directly; `hgdagger aggregate` (DAgger rounds) will call it on rounds 0..N.
+`hgdagger train` calls this directly; `hgdagger aggregate` (DAgger rounds) calls it on rounds 0..N.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -16,8 +18,8 @@ import torch
 
 from hgdagger.errors import UsageError
 from hgdagger.store import Dataset
-from hgdagger.store.sampler import ChunkSampler
-from policy import PolicyConfig, PolicyConfigError, VLAPolicy, get_preset
+from hgdagger.store.sampler import Batch, ChunkSampler
+from policy import PolicyConfig, PolicyConfigError, VLAPolicy, flow_loss, get_preset
 from policy.checkpoint import load_checkpoint
 from policy.train import TrainConfig, train
 
@@ -49,16 +51,51 @@ def check_lane(cfg: PolicyConfig, ds: Dataset, where: Path) -> None:
         raise UsageError(f"the policy needs cameras {cfg.cameras}; {where} has {ds.schema.cameras}.")
 
 
+def as_training_batch(b: Batch, tasks: tuple[str, ...], cfg: PolicyConfig) -> dict:
+    """A sampler's batch in the trainer's format, with the observation of the policy's lane."""
+    instructions = [tasks[k] if k < len(tasks) else "" for k in b.task]
+    observation = np.stack([b.images[c] for c in cfg.cameras], axis=1) if cfg.lane == "image" else \
+        b.keypoints.astype(np.float32)
+    return {"observation": torch.from_numpy(observation), "instructions": instructions,
+            "state": torch.from_numpy(b.state.astype(np.float32)),
+            "actions": torch.from_numpy(b.actions.astype(np.float32)), "valid": torch.from_numpy(b.mask)}
+
+
 def batches(sampler: ChunkSampler, tasks: tuple[str, ...], batch_size: int, cfg: PolicyConfig) -> Iterator[dict]:
-    """Endless training batches in the trainer's format, with the observation of the policy's lane."""
+    """Endless training batches in the trainer's format."""
     while True:
-        b = sampler.sample(batch_size, images=cfg.lane == "image")
-        instructions = [tasks[k] if k < len(tasks) else "" for k in b.task]
-        observation = np.stack([b.images[c] for c in cfg.cameras], axis=1) if cfg.lane == "image" else \
-            b.keypoints.astype(np.float32)
-        yield {"observation": torch.from_numpy(observation), "instructions": instructions,
-               "state": torch.from_numpy(b.state.astype(np.float32)),
-               "actions": torch.from_numpy(b.actions.astype(np.float32)), "valid": torch.from_numpy(b.mask)}
+        yield as_training_batch(sampler.sample(batch_size, images=cfg.lane == "image"), tasks, cfg)
+
+
+FIT_SAMPLES = 256  # frames per round the fit is measured on: a steady mean in a second or two of forward passes
+
+
+@torch.no_grad()
+def fit_by_round(policy: VLAPolicy, sampler: ChunkSampler, tasks: tuple[str, ...],
+                 samples: int = FIT_SAMPLES) -> dict[int, float]:
+    """Per round, the policy's flow loss on `samples` of the frames it was trained on (spread evenly over the
+    round's drawable frames), with noise, flow times (uniform) and RTC delays drawn from a fixed seed, so that
+    rounds and checkpoints compare. A round whose frames the policy fits several times worse than the
+    demonstrations' was trained too briefly for them (docs/dagger.md)."""
+    cfg, generator, fits = policy.cfg, torch.Generator().manual_seed(0), {}
+    policy.eval()
+    for n in sampler.readers:
+        drawn = sampler.index[(sampler.index[:, 0] == n) & (sampler.p > 0)]
+        if not len(drawn):
+            continue
+        picked = drawn[np.linspace(0, len(drawn) - 1, min(samples, len(drawn))).astype(int)]
+        total = 0.0
+        for start in range(0, len(picked), 64):
+            b = as_training_batch(sampler.get(picked[start:start + 64], images=cfg.lane == "image"), tasks, cfg)
+            size = len(b["instructions"])
+            noise = torch.randn(b["actions"].shape, generator=generator)
+            t = torch.rand(size, generator=generator) * 0.999 + 0.001
+            delay = torch.randint(0, cfg.rtc_max_delay + 1, (size,), generator=generator)
+            loss, _ = flow_loss(policy, b["observation"], b["instructions"], b["state"], b["actions"], b["valid"],
+                                delay, noise=noise, t=t)
+            total += loss.item() * size
+        fits[n] = total / len(picked)
+    return fits
 
 
 def reads_instruction(cfg: PolicyConfig, ds: Dataset) -> PolicyConfig:
@@ -110,8 +147,13 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
                    TrainConfig(steps=steps, lr=lr, warmup=min(100, steps // 10), checkpoint_every=max(1, steps // 5),
                                draws=draws, seed=seed),
                    out=out, resume=resume, lineage=lineage, progress=progress)
+    fit = {}
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, the process that wrote the checkpoint
+        fit = {str(n): v for n, v in fit_by_round(policy, sampler, ds.schema.tasks).items()}
+        kept = json.loads((out / "lineage.json").read_text())
+        (out / "lineage.json").write_text(json.dumps({**kept, "fit": fit}, indent=2))
     return {"checkpoint": str(out), "steps": len(losses), "first_loss": losses[0], "last_loss": losses[-1],
-            "frames": len(sampler), "rounds": rounds}
+            "frames": len(sampler), "rounds": rounds, "fit": fit}
 
 
 def untrained_checkpoint(out: Path, preset: str = "tiny") -> Path:

@@ -78,6 +78,10 @@ def test_a_small_experiment_reports_every_metric_per_round_with_lineage(experime
     assert lineage["rounds"] == hashes and all(hashes.values())
     assert lineage["parent"].endswith("round_001") and lineage["steps"] == 2 and len(lineage["loss_curve"]) == 2
     assert lineage["failed_weight"] == 0.5
+    # How well each checkpoint fits the demonstrations and its own round's frames, kept in its lineage.
+    assert set(lineage["fit"]) == {"0", "1", "2"} and all(v > 0 for v in lineage["fit"].values())
+    assert (rows[2]["fit_demos"], rows[2]["fit_new"]) == (lineage["fit"]["0"], lineage["fit"]["2"])
+    assert rows[0]["fit_demos"] > 0 and rows[0]["fit_new"] is None
     page = (cwd / result["files"]["html"]).read_text()
     assert page.count("data:image/png;base64,") == 3 and "intervention rate" in page
     assert (cwd / result["files"]["intervention"]).stat().st_size > 1000

@@ -106,3 +106,31 @@ def test_the_checkpoint_holds_the_weight_average_and_the_raw_weights_resume(tmp_
           out=tmp_path / "plain")
     plain_saved, plain_raw = weights(tmp_path / "plain")
     assert torch.equal(plain_saved[name], plain_raw[name])  # ema=0: the average is the latest
+
+
+def test_a_round_the_policy_was_not_trained_on_shows_in_its_fit_and_training_on_it_lowers_it(tmp_path):
+    # Towel demonstrations as round 0, shirt ones (other motions, other keypoints) as round 1: a state-lane
+    # policy trained on round 0 alone fits round 1's frames far worse than its own, by fixed draws that give
+    # the same figure again; trained on both, it fits round 1 better.
+    from hgdagger.demos import record_demos
+    from hgdagger.report import fitted
+    from hgdagger.scene import SceneConfig
+    from hgdagger.store import Dataset
+    from hgdagger.store.sampler import ChunkSampler
+    from hgdagger.training import fit_by_round, train_on_rounds
+
+    data = tmp_path / "ds"
+    record_demos(data, SceneConfig(cameras=(), time_limit=2.0), 2, 0)
+    record_demos(data, SceneConfig(task="shirt", cameras=(), time_limit=2.0), 1, 0, round_number=1)
+    towel = train_on_rounds(data, [0], tmp_path / "towel", preset="state", steps=80, batch_size=16, lr=2e-3)
+    assert set(towel["fit"]) == {"0"}
+    assert json.loads((tmp_path / "towel" / "lineage.json").read_text())["fit"] == towel["fit"]
+    ds = Dataset.open(data)
+    policy = load_checkpoint(tmp_path / "towel")
+    fit = fit_by_round(policy, ChunkSampler(ds, [0, 1], policy.cfg.horizon), ds.schema.tasks)
+    assert fit[0] == pytest.approx(towel["fit"]["0"], rel=1e-6)  # the draws are fixed
+    assert fit[1] > 3 * fit[0], fit
+    both = train_on_rounds(data, [0, 1], tmp_path / "both", steps=80, batch_size=16, lr=2e-3, parent=tmp_path / "towel")
+    assert both["fit"]["1"] < fit[1] / 2, (both["fit"], fit)
+    assert fitted(both["fit"], 1) == (f"flow loss on the demonstrations {both['fit']['0']:.3f}, on round 1's frames "
+                                      f"{both['fit']['1']:.3f} (fixed draws)")
