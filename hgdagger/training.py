@@ -6,7 +6,6 @@ and how well the trained policy fits each round's frames (its `fit`, kept in the
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -19,6 +18,7 @@ import torch
 from hgdagger.errors import UsageError
 from hgdagger.store import Dataset
 from hgdagger.store.sampler import Batch, ChunkSampler
+from hgdagger.store.schema import read_json, write_json
 from policy import PolicyConfig, PolicyConfigError, VLAPolicy, flow_loss, get_preset
 from policy.checkpoint import load_checkpoint
 from policy.train import TrainConfig, train
@@ -150,8 +150,7 @@ def train_on_rounds(dataset: Path, rounds: list[int], out: Path, preset: str = "
     fit = {}
     if os.environ.get("RANK", "0") == "0":  # under torchrun, the process that wrote the checkpoint
         fit = {str(n): v for n, v in fit_by_round(policy, sampler, ds.schema.tasks).items()}
-        kept = json.loads((out / "lineage.json").read_text())
-        (out / "lineage.json").write_text(json.dumps({**kept, "fit": fit}, indent=2))
+        write_json(out / "lineage.json", {**read_json(out / "lineage.json", "checkpoint lineage"), "fit": fit})
     return {"checkpoint": str(out), "steps": len(losses), "first_loss": losses[0], "last_loss": losses[-1],
             "frames": len(sampler), "rounds": rounds, "fit": fit}
 
