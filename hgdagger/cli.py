@@ -392,7 +392,7 @@ def train_cmd(
                                  progress=lambda k, loss: bar.update(job, completed=k, loss=loss))
     _emit(result, as_json, lambda r: print(
         f"trained {r['steps']} steps on {r['frames']} frames: loss {r['first_loss']:.4f} -> {r['last_loss']:.4f}; "
-        f"checkpoint {r['checkpoint']}; flow loss per round (fixed draws): "
+        f"checkpoint {r['checkpoint']}" + ("; flow loss per round (fixed draws): " if r["fit"] else "")
         + ", ".join(f"round {n} {v:.3f}" for n, v in r["fit"].items())))
 
 

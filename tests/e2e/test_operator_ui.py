@@ -24,7 +24,9 @@ CHROMIUM = shutil.which("chromium")
 pytestmark = pytest.mark.skipif(CHROMIUM is None,
                                 reason="Debian's chromium is missing (apt-get install chromium; see README)")
 # Camera images a quarter of the default's pixels: the feeds and the training behave the same, in less time.
-SCENE = SceneConfig(image_height=120, image_width=160)
+# Episodes end only when the test resets them: a towel episode that reached the task's 20 s while the test
+# waited for a line about it (on a busy machine) took that line with it.
+SCENE = SceneConfig(image_height=120, image_width=160, time_limit=600.0)
 ARGS = ["--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-sandbox"]
 
 
@@ -168,7 +170,7 @@ def test_operator_ui_end_to_end(app, tmp_path):
                  what="the shirt's own instruction")
         wait_for(lambda: watcher.get_by_role("combobox").input_value() == "shirt", what="the watcher to see it")
         episode = app.session.status().episode
-        press(page.get_by_role("button", name="Reset (N)"))  # a fresh episode, 20 s ahead
+        press(page.get_by_role("button", name="Reset (N)"))  # a fresh episode
         wait_for(lambda: app.session.status().episode > episode, what="the reset")
         assert app.scene.task.name == "shirt"
         wait_for(lambda: app.view.scene is app.scene and len(app.view.cloth.vertices) == len(app.scene.cloth())
