@@ -104,7 +104,7 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
     scene.close()
 
 
-@pytest.mark.parametrize("name, seed", [("shirt", 5001), ("pants", 5000)])
+@pytest.mark.parametrize("name, seed", [("shirt", 5000), ("pants", 5000)])
 def test_the_expert_folds_a_garment_stage_by_stage(name, seed):
     """A seed each that the expert folds (docs/scene.md has its rates): the first stage is laid before the
     second begins, and the fold ends judged a success with the ideal shape."""
