@@ -48,6 +48,9 @@ def test_the_shirts_sleeves_and_the_pants_legs_are_where_the_keypoints_say():
     assert shirt[s.keypoint("left_sleeve"), 1] > shirt[s.keypoint("left_hem"), 1] + 0.1
     with pytest.raises(UsageError, match="cut away"):
         s.vertex((0, 0))  # under the left sleeve there is no cloth
+    # The two grippers lay the sleeves onto the chest points at once: at 7 cm apart they collided.
+    chest = np.linalg.norm(shirt[s.keypoint("left_chest")] - shirt[s.keypoint("right_chest")])
+    assert chest * (1 - SceneConfig().size_jitter) >= 0.12
     p = GARMENTS["pants"]
     gap = np.linalg.norm(p.layout()[p.keypoint("front_inner_hem")] - p.layout()[p.keypoint("back_inner_hem")])
     assert gap == pytest.approx(0.035, abs=1e-3)  # the legs are apart by one cut cell
