@@ -164,15 +164,15 @@ SHIRT = Garment(
 PANTS = Garment(
     name="pants", size=(0.315, 0.245), count=(10, 8), cut=((4, 3, 9, 4),), rgba=(0.3, 0.3, 0.4, 1), place=(0.07, 0.0),
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (9, 0)), ("back_hem", (9, 7)),
-            ("front_inner_hem", (9, 3)), ("back_inner_hem", (9, 4)), ("crotch", (4, 4)), ("front_hip", (4, 0)),
-            ("back_hip", (4, 7))),
+            ("front_inner_hem", (9, 3)), ("back_inner_hem", (9, 4)), ("crotch", (4, 4)), ("front_hem_in", (9, 1)),
+            ("back_waist_in", (0, 6))),
 )
-# A skirt lying on its side, the narrow waist at the left (i = 0), the hem towards the right arm. Its waist is
-# 5/7 of the hem's width, so that a waist corner folded over lands on a lattice vertex of the hem, (8, 1).
+# A skirt lying on its side, the narrow waist at the left (i = 0), the hem towards the right arm; its waist is
+# 5/7 of the hem's width.
 SKIRT = Garment(
     name="skirt", size=(0.28, 0.30), count=(9, 8), taper=5 / 7, rgba=(0.55, 0.3, 0.6, 1), place=(-0.07, 0.0),
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (8, 0)), ("back_hem", (8, 7)),
-            ("front_hem_inner", (8, 1)), ("waist_mid", (0, 4)), ("back_mid", (4, 7)), ("hem_mid", (8, 4)),
+            ("front_waist_in", (0, 1)), ("back_hem_in", (8, 5)), ("back_mid", (4, 7)), ("hem_mid", (8, 4)),
             ("centre", (4, 4))),
 )
 
@@ -194,12 +194,12 @@ TASKS: dict[str, Task] = {
              time_limit=30.0),
         Task(name="pants", garment=PANTS, instruction="fold the pants: one leg onto the other, then hems to waist",
              stages=(_both(("front_waist", "back_waist"), ("front_hem", "back_hem")),
-                     (Move(arm="right", grasp="front_hem", onto="front_waist"),)),
+                     (Move(arm="right", grasp="front_hem_in", onto="back_waist_in"),)),
              time_limit=30.0),
         # The narrow waist half is laid on the wide hem half (laying the wide half on the narrow one bunches it).
         Task(name="skirt", garment=SKIRT, instruction="fold the skirt in half along its length, then waist to hem",
              stages=(_both(("front_waist", "back_waist"), ("front_hem", "back_hem")),
-                     (Move(arm="left", grasp="front_waist", onto="front_hem_inner"),)),
+                     (Move(arm="left", grasp="front_waist_in", onto="back_hem_in"),)),
              time_limit=30.0),
     )
 }
