@@ -67,6 +67,19 @@ def test_a_clean_fold_is_never_judged_lost(scene):
     assert info.outcome.success
 
 
+def test_a_clean_two_stage_fold_is_never_judged_lost():
+    """The pants' second fold carries the first stage's anchors (the hem pair) across the piece by design:
+    judged against the first stage's layout, a clean fold was 'lost' for 2.3 s, and the operator gave up."""
+    scene = FoldingScene(SceneConfig(task="pants", cameras=()))
+    expert = FoldingExpert(scene_config=scene.config)
+    scene.reset(5003)
+    expert.reset(scene)
+    while not (info := scene.step(expert.action(scene))).done:
+        assert not expert.lost(scene, info.outcome), scene.t
+    assert info.outcome.success
+    scene.close()
+
+
 def test_the_operator_hands_back_only_with_both_hands_free(scene):
     """Taken over mid-carry with a control time already spent, it finishes the carry before handing back."""
     gating = GatingConfig(min_control=0.02, max_control=0.02)

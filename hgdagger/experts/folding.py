@@ -143,8 +143,7 @@ class FoldingExpert:
         # an earlier stage's pairs (they travel with it), which must not send the arms back to that stage. (A
         # later stage may grasp a keypoint an earlier one carried, so what is held alone does not tell which
         # stage it is for; nor does geometry, since an earlier fold pulls a later one's keypoints closer.)
-        begun = [k for k, stage in enumerate(task.stages)
-                 if any(g.keypoint(m.grasp) in scene.layers(m.arm) and self._stage_of(m.arm) == k for m in stage)]
+        begun = self._begun(scene)
         jobs: dict[str, _Job] = {}
         for k in range(max(begun, default=0), len(task.stages)):
             restores, folds = {}, {}
@@ -167,6 +166,16 @@ class FoldingExpert:
                 break
         return jobs
 
+    def _begun(self, scene: FoldingScene) -> list[int]:
+        """The stages under way: one of whose keypoints an arm working on that stage holds."""
+        g = scene.task.garment
+        return [k for k, stage in enumerate(scene.task.stages)
+                if any(g.keypoint(m.grasp) in scene.layers(m.arm) and self._stage_of(m.arm) == k for m in stage)]
+
+    def _done(self, scene: FoldingScene, verts: np.ndarray) -> list[bool]:
+        """Per stage, whether every keypoint of it lies laid on its target."""
+        return [all(self._laid(scene, verts, m, k) for m in stage) for k, stage in enumerate(scene.task.stages)]
+
     def _started(self, scene: FoldingScene, verts: np.ndarray, move: Move, layout: np.ndarray) -> bool:
         """Whether the fold `move` is under way: its anchor then lies under the top layer, and restoring the
         anchor would undo the fold. `layout` is the ideal layout before the move's stage."""
@@ -186,18 +195,23 @@ class FoldingExpert:
 
     def lost(self, scene: FoldingScene, outcome: FoldOutcome) -> bool:
         """Whether the fold can no longer succeed by this expert's means: an anchor lies past the task's drift
-        limit under a fold already under way, or every keypoint is laid on targets narrowed past `width_kept`."""
+        limit under a fold already under way, or every keypoint is laid on targets narrowed past `width_kept`.
+        A stage that a later one has begun or finished is not judged by its anchors: the later fold carries
+        them on by design."""
         task, verts = scene.task, scene.cloth()
         g = task.garment
         layouts = scene.layouts
+        done = self._done(scene, verts)
+        later = max([*self._begun(scene), *(k for k, d in enumerate(done) if d)], default=-1)
         for k, stage in enumerate(task.stages):
+            if k < later:
+                continue
             for move in stage:
                 b = g.keypoint(move.onto)
                 if (np.linalg.norm(verts[b, :2] - layouts[k][b, :2]) > task.drift
                         and self._started(scene, verts, move, layouts[k])):
                     return True
-        laid = all(self._laid(scene, verts, m, k) for k, stage in enumerate(task.stages) for m in stage)
-        return outcome.width_ratio < task.width_kept and laid
+        return outcome.width_ratio < task.width_kept and all(done)
 
     def _laid(self, scene: FoldingScene, verts: np.ndarray, move: Move, stage: int) -> bool:
         """Whether the move's keypoint lies released on its target. One held again by an arm that is working
