@@ -109,24 +109,6 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
 
 # Pants seed 5003 and skirt seed 5001 fold only since their one-armed second fold grasps the stack one vertex
 # in from its corner: grasped at the corner, pants 5003 lost the waist pair and skirt 5001 ended at IoU 0.75.
-def test_a_pinch_catches_each_layer_of_a_stack_once():
-    """A vertex next to one already caught (a mesh edge) is that layer again, not one more: pants whose second
-    fold's pinch also caught the corner beside the vertex under it lost the first stage's pair (seeds 5001,
-    5010, 5024, 5047)."""
-    scene = FoldingScene(SceneConfig(task="pants", cameras=()))
-    scene.reset(0)
-    c, g = scene._require(), scene.task.garment
-    pinch = scene.pinch("right")
-    top, under, beside = (g.vertex(ij) for ij in ((9, 1), (9, 6), (9, 7)))
-    verts = scene.cloth() + [1.0, 1.0, 0.0]  # the rest of the cloth far from the fingers
-    verts[top], verts[under], verts[beside] = pinch, pinch - [0, 0, 0.005], pinch + [0.01, 0, 0]
-    scene.data.qpos[c.vert_qadr[:, None] + np.arange(3)] = verts - c.vert_body_pos
-    mujoco.mj_forward(scene.model, scene.data)
-    c.grasp.update(scene.data, {"left": 1.0, "right": 0.5}, {"left": 1.0, "right": 0.0})  # the fingers close
-    assert scene.layers("right") == (top, under)
-    scene.close()
-
-
 @pytest.mark.parametrize("name, seed", [("shirt", 5000), ("pants", 5003), ("skirt", 5001)])
 def test_the_expert_folds_a_garment_stage_by_stage(name, seed):
     """A seed each that the expert folds (docs/scene.md has its rates): the first stage is laid before the

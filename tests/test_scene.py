@@ -8,7 +8,7 @@ from hgdagger.experts.folding import FoldingExpert
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene import STATE_DIM, FoldingScene, SceneConfig
 from hgdagger.scene.metrics import on_table
-from hgdagger.scene.mjcf import ARMS
+from hgdagger.scene.mjcf import ARMS, CATCH_DEPTH, CLOTH_RADIUS
 
 
 def test_reset_is_deterministic_per_seed(scene):
@@ -122,10 +122,8 @@ def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at:
 
 
 @pytest.mark.parametrize(("task", "seed", "joints", "at"), [
-    # An arm carrying a stacked pinch: a shoulder-elbow oscillation from 9.6 s, blown up by 9.8 s.
-    ("pants", 5008, ("shoulder", "elbow", "wrist_rotate"), 9.6),
-    # The free arm's wrist rotation runs away as it approaches over the cloth, blown up by 11.04 s.
-    ("skirt", 5077, ("wrist_rotate",), 10.84),
+    # Undamped, pants seed 5015 blows up at 12.86 s.
+    ("pants", 5015, ("shoulder", "elbow", "wrist_rotate"), 12.2),
 ])
 def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up(task, seed, joints, at):
     """Undamped, the episode blows up within a second of `at`; the same state with the scene's damping
@@ -138,14 +136,15 @@ def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up
 
 
 def test_a_vertex_pressed_between_two_tiles_is_caught_below_the_table_top():
-    """Skirt seed 5156 (its wrists undamped): at 15.1 s the free arm presses a vertex 3 mm from a seam of the
-    tiles. Without the catch plane it slips 2.7 cm down between them (once, it fell on until the scene counted
-    a blow-up); with the plane it stays within the plane's depth."""
-    lowest = {catch: _run_the_expert("skirt", 5156, ("wrist_rotate",), np.inf, 15.3, catch=catch)[1]
+    """Skirt seed 5152 (its wrists undamped): at 13.9 s a vertex goes 2.7 cm down between the tiles without the
+    catch plane (with the skirt's earlier fold, seed 5156 at 15.1 s: once it fell on until the scene counted a
+    blow-up); with the plane it stays within the plane's depth."""
+    lowest = {catch: _run_the_expert("skirt", 5152, ("wrist_rotate",), np.inf, 14.1, catch=catch)[1]
               for catch in (False, True)}
     if lowest[False] > -0.02:
-        pytest.skip("this machine's arithmetic did not press skirt seed 5156's vertex between the tiles")
-    assert lowest[False] < -0.02 and lowest[True] > -0.008, lowest  # the plane at -1 cm, a 5 mm vertex, soft contact
+        pytest.skip("this machine's arithmetic did not press skirt seed 5152's vertex between the tiles")
+    # Pressed by a finger, a vertex may sink into the soft plane (1 cm down) by up to its own radius, no further.
+    assert lowest[False] < -0.02 and lowest[True] > -(CATCH_DEPTH + CLOTH_RADIUS), lowest
 
 
 def test_nan_action_is_refused(scene):

@@ -192,6 +192,9 @@ TASKS: dict[str, Task] = {
              stages=(_both(("left_sleeve", "left_chest"), ("right_sleeve", "right_chest")),
                      _both(("left_hem", "left_shoulder"), ("right_hem", "right_shoulder"))),
              time_limit=30.0),
+        # A one-armed fold of a two-layer stack grasps it one vertex in from its corner, on the top layer, and lays
+        # it onto the bottom layer's vertex: there the pinch catches both layers, and the corners (the first
+        # stage's pair) hang alike (docs/scene.md: at the corner, pants folded 5 of 20 seeds and the skirt 0).
         Task(name="pants", garment=PANTS, instruction="fold the pants: one leg onto the other, then hems to waist",
              stages=(_both(("front_waist", "back_waist"), ("front_hem", "back_hem")),
                      (Move(arm="right", grasp="front_hem_in", onto="back_waist_in"),)),

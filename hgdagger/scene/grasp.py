@@ -7,7 +7,7 @@ friction is raised, and fails with the CG solver), so grasping is modelled: each
 lies within `BIND_RADIUS` of the pinch point (midway between the fingertips), the first equality is pointed
 at that vertex's body, anchored where the vertex is now (so nothing jumps), and switched on; the others
 catch the vertices stacked with it (within `STACK_RADIUS` in xy and `STACK_DEPTH` in height), as fingers
-pinch every layer of a folded garment, each layer once (a vertex next to one already caught is that layer). When the gripper is commanded open past `RELEASE_OPENING`, all are
+pinch every layer of a folded garment. When the gripper is commanded open past `RELEASE_OPENING`, all are
 switched off. A `weld` would be wrong: vertex bodies cannot rotate, so it would lock the gripper's
 orientation.
 """
@@ -54,8 +54,6 @@ class GraspAssist:
         self.site = {a: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, f"{a}_pinch") for a in self.arms}
         self.body = {a: self.model.eq_obj1id[self.eq[a][0]] for a in self.arms}
         self.vert_body = self.model.flex_vertbodyid.copy()
-        start, count = self.model.flex_edgeadr[0], self.model.flex_edgenum[0]
-        self.edges = {frozenset(map(int, e)) for e in self.model.flex_edge[start:start + count]}
         self.reset()
 
     def reset(self, data: mujoco.MjData | None = None) -> None:
@@ -99,11 +97,8 @@ class GraspAssist:
         near = np.linalg.norm(verts[:, :2] - verts[v, :2], axis=1)
         stacked = (near < STACK_RADIUS) & (np.abs(verts[:, 2] - verts[v, 2]) < STACK_DEPTH) & np.isfinite(dist)
         stacked[v] = False
-        # Fingers catch each layer once: a vertex next to one already caught (a mesh edge) is that layer again.
-        layers = [v]
-        for u in np.flatnonzero(stacked)[np.argsort(near[stacked])]:
-            if len(layers) < LAYERS and all(frozenset((int(u), w)) not in self.edges for w in layers):
-                layers.append(int(u))
+        order = np.flatnonzero(stacked)[np.argsort(near[stacked])]
+        layers = [v, *[int(u) for u in order[: LAYERS - 1]]]
         body = self.body[arm]
         rot, origin = data.xmat[body].reshape(3, 3), data.xpos[body]
         for eq, u in zip(self.eq[arm], layers, strict=False):
