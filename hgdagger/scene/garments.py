@@ -157,7 +157,7 @@ TOWEL = Garment(name="towel", size=(0.30, 0.26), count=(8, 8))
 SHIRT = Garment(
     name="shirt", size=(0.42, 0.245), count=(13, 8), cut=((0, 0, 2, 4), (10, 0, 12, 4)), rgba=(0.25, 0.45, 0.8, 1),
     points=(("left_hem", (2, 0)), ("right_hem", (10, 0)), ("left_shoulder", (2, 7)), ("right_shoulder", (10, 7)),
-            ("left_sleeve", (0, 6)), ("right_sleeve", (12, 6)), ("left_chest", (4, 6)), ("right_chest", (8, 6)),
+            ("left_sleeve", (0, 7)), ("right_sleeve", (12, 7)), ("left_chest", (4, 7)), ("right_chest", (8, 7)),
             ("centre", (6, 3))),
 )
 # Pants lying on their side, waist at the left (i = 0), legs towards the right arm; the front leg is j < 4.
