@@ -4,7 +4,9 @@ import numpy as np
 
 from hgdagger.evaluate import evaluate, run_episode
 from hgdagger.experts import FoldingExpert
+from hgdagger.experts.folding import ExpertConfig
 from hgdagger.experts.random_motion import RandomMotion
+from hgdagger.experts.spreading import hand_paths, spoilt
 from hgdagger.scene import FoldingScene, SceneConfig
 from hgdagger.scene.mjcf import ARMS
 
@@ -136,4 +138,34 @@ def test_an_expert_reset_for_an_episode_acts_as_a_fresh_one_whatever_it_ran_befo
     for _ in range(300):
         scene.step(used.action(scene))
     assert np.array_equal(commands(used), commands(FoldingExpert(scene_config=config)))
+    scene.close()
+
+
+def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
+    """Turned 0.5 rad and shifted 5 cm off its place, the towel is too far from flat to fold: the expert hangs it
+    from its back corners, lays it down drawn out at its place (those corners within 1 cm), then folds it. A
+    towel lying flat is never spread."""
+    scene = FoldingScene(SceneConfig(cameras=()))
+    scene.reset(5001)
+    task, c, flat = scene.task, scene._require(), scene.layouts[0]
+    assert not spoilt(task, scene.cloth(), scene.layouts, ExpertConfig().spread_at)
+    middle = flat[:, :2].mean(axis=0)
+    turn = np.array([[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]])
+    askew = flat.copy()
+    askew[:, :2] = (flat[:, :2] - middle) @ turn.T + middle + [0.05, 0.0]
+    scene.data.qpos[c.vert_qadr[:, None] + np.arange(3)] = askew - c.vert_body_pos
+    assert spoilt(task, askew, scene.layouts, ExpertConfig().spread_at)
+
+    hang = [task.garment.keypoint(name) for name in task.garment.hang]
+    paths = hand_paths(task, flat, clearance=0.04)
+    assert all(np.allclose(paths[arm].end, flat[v]) for arm, v in zip(ARMS, hang, strict=True))
+    expert = FoldingExpert()
+    expert.reset(scene)
+    laid = None
+    while not (info := scene.step(expert.action(scene))).done:
+        if laid is None and all(expert.arms[a].job == "spread" and expert.arms[a].phase == "release" for a in ARMS):
+            laid = scene.cloth()[hang]
+    assert laid is not None, "the towel was never spread"
+    assert np.linalg.norm(laid[:, :2] - flat[hang, :2], axis=1).max() < 0.01
+    assert info.outcome.success
     scene.close()

@@ -7,6 +7,9 @@ episode (after a policy, an operator or random actions) and still finish. It wor
 (the one an arm is carrying a keypoint for, or else the first with a pair not laid), measured against that
 stage's ideal layout (`scene.layouts`):
 
+0. spread: a garment too far from flat to fold (a keypoint of its hang edge lies more than `spread_at` from
+   its place in every ideal layout, with no fold under way) is hung from its back edge and laid down drawn
+   out flat at its flat place (`hgdagger.experts.spreading`);
 1. restore: a keypoint the stage lays onto (an anchor) that lies too far from its ideal place is picked up
    and put back there first (re-spreading a dragged or bunched cloth);
 2. fold: each arm grasps its keypoint, both lift together once both hold, carry over the target (re-aimed
@@ -26,6 +29,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hgdagger.errors import UsageError
+from hgdagger.experts.spreading import HandPath, hand_paths, spoilt
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Move
@@ -37,6 +41,7 @@ from hgdagger.scene.sim import FoldingScene
 
 RELEASE_ANGLE = 0.3  # rad left on the carry arc within which fingers seen opening are letting go
 CARRY_PHASES = ("arc", "settle", "lift", "release")
+SPREAD_PHASES = ("hold", "rise", "poised", "lay", *CARRY_PHASES[1:])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -60,9 +65,14 @@ class ExpertConfig:
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
     done_margin: float = 0.0  # a laid corner this far inside the task's tolerance needs no more work
     started_at: float = 0.3  # share of the way to its target after which a fold counts as under way
+    spread_at: float = 0.05  # a keypoint the first stage leaves in place this far off: spread the garment
+    hang_clearance: float = 0.04  # m between the table and the garment hung to be spread
+    spread_speed: float = 0.1  # m/s along the slope that lays a hung garment down
+    hang_stretch: float = 0.02  # m a hung garment stretches: the slope starts this much higher and draws it taut
+    settle_swing: float = 1.0  # s the hung garment is held still over its place before it is laid
 
     def __post_init__(self) -> None:
-        if min(self.speed, self.carry_speed, self.reach_tol) <= 0:
+        if min(self.speed, self.carry_speed, self.reach_tol, self.spread_speed, self.spread_at) <= 0:
             raise UsageError("expert speeds and tolerances must be positive.")
         if self.dwell < 0:
             raise UsageError("the expert's dwell before closing must not be negative.")
@@ -94,6 +104,7 @@ class _Arm:
     pinch: np.ndarray = field(default_factory=lambda: np.zeros(3))
     opening: float = 1.0
     angle: float = np.pi
+    progress: float = 0.0  # share of the spreading slope behind the hand
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
@@ -144,6 +155,10 @@ class FoldingExpert:
         # later stage may grasp a keypoint an earlier one carried, so what is held alone does not tell which
         # stage it is for; nor does geometry, since an earlier fold pulls a later one's keypoints closer.)
         begun = self._begun(scene)
+        if self._spread_due(scene, verts, begun):
+            paths = hand_paths(task, layouts[0], cfg.hang_clearance)
+            return {arm: _Job("spread", g.keypoint(g.hang[i]), path.end, path.end, path.start)
+                    for i, (arm, path) in enumerate(paths.items())}
         jobs: dict[str, _Job] = {}
         for k in range(max(begun, default=0), len(task.stages)):
             restores, folds = {}, {}
@@ -166,6 +181,15 @@ class FoldingExpert:
                 break
         return jobs
 
+    def _spread_due(self, scene: FoldingScene, verts: np.ndarray, begun: list[int]) -> bool:
+        """Whether the garment is to be spread now: a spread under way (an arm spreading holds its hang
+        keypoint) goes on; otherwise one begins when no stage is under way and the garment is spoilt."""
+        g = scene.task.garment
+        if any(self._job_of(a) == "spread" and g.keypoint(name) in scene.layers(a)
+               for a, name in zip(ARMS, g.hang, strict=True)):
+            return True
+        return not begun and spoilt(scene.task, verts, scene.layouts, self.config.spread_at)
+
     def _begun(self, scene: FoldingScene) -> list[int]:
         """The stages under way: one of whose keypoints an arm working on that stage holds."""
         g = scene.task.garment
@@ -181,6 +205,10 @@ class FoldingExpert:
         anchor would undo the fold. `layout` is the ideal layout before the move's stage."""
         a = scene.task.garment.keypoint(move.grasp)
         return a in scene.layers(move.arm) or self._folded(scene, verts, move, layout) > self.config.started_at
+
+    def _job_of(self, arm: str) -> str:
+        """The kind of job `arm` is doing ("idle" before its first)."""
+        return self.arms[arm].job if arm in self.arms else "idle"
 
     def _stage_of(self, arm: str) -> int:
         """The stage `arm` is working on (-1 before its first job)."""
@@ -201,6 +229,8 @@ class FoldingExpert:
         task, verts = scene.task, scene.cloth()
         g = task.garment
         layouts = scene.layouts
+        if self._spread_due(scene, verts, self._begun(scene)):
+            return False  # spreading is its way back
         done = self._done(scene, verts)
         later = max([*self._begun(scene), *(k for k, d in enumerate(done) if d)], default=-1)
         for k, stage in enumerate(task.stages):
@@ -261,6 +291,12 @@ class FoldingExpert:
                 goal, opening, speed = here + [0, 0, 0.02], 1.0, cfg.speed  # wrong vertex: let go
             elif job == "retreat":
                 goal, opening, speed = self._retreat(arm, st, here), 1.0, cfg.speed
+            elif job == "spread" and holding[arm] == vertex:
+                partner = next(a for a in ARMS if a != arm)
+                offset = here - verts[vertex]
+                goal, opening, speed = self._spread(st, verts[vertex], HandPath(origin, final), self.arms[partner],
+                                                    holding[partner] == jobs[partner].vertex, t, dt)
+                goal, aim = goal + offset, final
             elif holding[arm] == vertex:
                 partners = [a for a in ARMS if a != arm and a in jobs and jobs[a].kind == job]
                 lag = max([self.arms[p].angle if holding[p] == jobs[p].vertex else np.pi for p in partners],
@@ -382,6 +418,50 @@ class FoldingExpert:
             return place, 0.0, cfg.speed * 0.3
         # Fingertips that open while pressed into the laid layers push them off target: rise a little first.
         above = place + [0, 0, cfg.release_lift]
+        if st.phase == "lift":
+            if here[2] > above[2] - 0.003 or t - st.since > 0.3:
+                self._enter(st, "release", t)
+            return above, 0.0, cfg.speed * 0.3
+        return above, 1.0, cfg.speed * 0.3
+
+    def _spread(self, st: _Arm, here: np.ndarray, path: HandPath, partner: _Arm, partner_holds: bool, t: float,
+                dt: float) -> tuple[np.ndarray, float, float]:
+        """Hang the garment from the held keypoint (`here`, where it is now) and lay it down along `path`: wait
+        until the partner holds its own, rise straight up to the path's height, move over its start, wait for
+        the partner there, go down the slope no faster than the partner, and let go together."""
+        cfg = self.config
+        if st.phase not in SPREAD_PHASES:
+            st.origin, st.progress = here.copy(), 0.0
+            self._enter(st, "hold", t)
+        start, end = path.start, np.array([path.end[0], path.end[1], cfg.place_height])
+        if st.phase == "hold":
+            if partner_holds:
+                self._enter(st, "rise", t)
+            return st.origin, 0.0, cfg.speed
+        if st.phase == "rise":
+            # Up and over at once, slowing down on the way in: a hung garment that stops short swings.
+            if np.linalg.norm(here - start) < 2 * cfg.reach_tol or t - st.since > 4.0:
+                self._enter(st, "poised", t)
+            return start, 0.0, max(min(2 * cfg.spread_speed, 3 * np.linalg.norm(here - start)), 0.02)
+        if st.phase == "poised" and partner.phase in SPREAD_PHASES[2:] and t - st.since > cfg.settle_swing:
+            self._enter(st, "lay", t)
+        if st.phase == "poised":
+            return start, 0.0, cfg.speed
+        # The slope starts where the hung garment's lowest edge, stretched, touches the table over its flat
+        # place; it then lays the cloth no faster than the hands draw it back, so the laid part lies taut.
+        touch = np.array([start[0], start[1], start[2] - cfg.hang_clearance + cfg.hang_stretch])
+        if st.phase == "lay":
+            ahead = {"lay": partner.progress + 0.05, "poised": 0.0}.get(partner.phase, 1.0)
+            st.progress = min(st.progress + cfg.spread_speed / max(np.linalg.norm(end - touch), 1e-3) * dt, ahead, 1.0)
+            if st.progress >= 1.0:
+                self._enter(st, "settle", t)
+            return touch + (end - touch) * st.progress, 0.0, cfg.speed
+        ready = partner.phase in CARRY_PHASES[1:]
+        above = end + [0, 0, cfg.release_lift]
+        if st.phase == "settle":
+            if ready and (np.linalg.norm(here - end) < cfg.reach_tol or t - st.since > 1.0):
+                self._enter(st, "lift", t)
+            return end, 0.0, cfg.speed * 0.3
         if st.phase == "lift":
             if here[2] > above[2] - 0.003 or t - st.since > 0.3:
                 self._enter(st, "release", t)

@@ -36,6 +36,9 @@ class Garment:
     # Where the piece's middle lies from the table's cloth centre (m, x y): a fold that carries a keypoint
     # across the whole piece must end where the carrying arm still reaches with its gripper pointing down.
     place: tuple[float, float] = (0.0, 0.0)
+    # The two keypoints of the back edge (the left arm's, the right arm's) that the garment is hung from to
+    # spread it (hgdagger/experts/spreading.py).
+    hang: tuple[str, str] = ("back_left", "back_right")
     mass: float = 0.12  # kg, whole piece
     friction: float = 1.0
     rgba: tuple[float, float, float, float] = (0.85, 0.35, 0.25, 1.0)
@@ -61,6 +64,8 @@ class Garment:
             if tuple(ij) not in self._ids:
                 raise UsageError(f"garment {self.name!r}: keypoint {name!r} at {ij} is not on the cloth.")
         object.__setattr__(self, "_keypoint_ids", {n: self._ids[tuple(ij)] for n, ij in self.keypoints().items()})
+        for name in self.hang:
+            self.keypoint(name)
 
     @property
     def full(self) -> bool:
@@ -159,6 +164,7 @@ SHIRT = Garment(
     points=(("left_hem", (2, 0)), ("right_hem", (10, 0)), ("left_shoulder", (2, 7)), ("right_shoulder", (10, 7)),
             ("left_sleeve", (0, 7)), ("right_sleeve", (12, 7)), ("left_chest", (4, 7)), ("right_chest", (8, 7)),
             ("centre", (6, 3))),
+    hang=("left_sleeve", "right_sleeve"),
 )
 # Pants lying on their side, waist at the left (i = 0), legs towards the right arm; the front leg is j < 4.
 PANTS = Garment(
@@ -166,6 +172,7 @@ PANTS = Garment(
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (9, 0)), ("back_hem", (9, 7)),
             ("front_inner_hem", (9, 3)), ("back_inner_hem", (9, 4)), ("crotch", (4, 4)), ("front_hem_in", (9, 1)),
             ("back_waist_in", (0, 6))),
+    hang=("back_waist", "back_hem"),
 )
 # A skirt lying on its side, the narrow waist at the left (i = 0), the hem towards the right arm; its waist is
 # 5/7 of the hem's width.
@@ -174,6 +181,7 @@ SKIRT = Garment(
     points=(("front_waist", (0, 0)), ("back_waist", (0, 7)), ("front_hem", (8, 0)), ("back_hem", (8, 7)),
             ("front_waist_in", (0, 1)), ("back_hem_in", (8, 5)), ("back_mid", (4, 7)), ("hem_mid", (8, 4)),
             ("centre", (4, 4))),
+    hang=("back_waist", "back_hem"),
 )
 
 GARMENTS: dict[str, Garment] = {g.name: g for g in (TOWEL, SHIRT, PANTS, SKIRT)}
