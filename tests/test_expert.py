@@ -143,8 +143,8 @@ def test_an_expert_reset_for_an_episode_acts_as_a_fresh_one_whatever_it_ran_befo
 
 def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
     """Turned 0.5 rad and shifted 5 cm off its place, the towel is too far from flat to fold: the expert hangs it
-    from its back corners, lays it down drawn out at its place (those corners within 1 cm), then folds it. A
-    towel lying flat is never spread."""
+    from its back corners, lays it down drawn out at its place (those corners within 1 cm), then folds it, and
+    never judges the fold lost meanwhile. A towel lying flat is not spoilt."""
     scene = FoldingScene(SceneConfig(cameras=()))
     scene.reset(5001)
     task, c, flat = scene.task, scene._require(), scene.layouts[0]
@@ -163,6 +163,7 @@ def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
     expert.reset(scene)
     laid = None
     while not (info := scene.step(expert.action(scene))).done:
+        assert not expert.lost(scene, info.outcome)  # spreading is a way back: the simulated operator waits
         if laid is None and all(expert.arms[a].job == "spread" and expert.arms[a].phase == "release" for a in ARMS):
             laid = scene.cloth()[hang]
     assert laid is not None, "the towel was never spread"
