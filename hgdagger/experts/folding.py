@@ -7,9 +7,9 @@ episode (after a policy, an operator or random actions) and still finish. It wor
 (the one an arm is carrying a keypoint for, or else the first with a pair not laid), measured against that
 stage's ideal layout (`scene.layouts`):
 
-0. spread: a garment too far from flat to fold (a keypoint of its hang edge lies more than `spread_at` from
-   its place in every ideal layout, with no fold under way) is hung from its back edge and laid down drawn
-   out flat at its flat place (`hgdagger.experts.spreading`);
+0. spread: a garment too far from flat to fold (a keypoint that no stage moves lies more than `spread_at`
+   from its place), before its first fold has begun, is hung from its back edge and laid down drawn out flat
+   at its flat place (`hgdagger.experts.spreading`);
 1. restore: a keypoint the stage lays onto (an anchor) that lies too far from its ideal place is picked up
    and put back there first (re-spreading a dragged or bunched cloth);
 2. fold: each arm grasps its keypoint, both lift together once both hold, carry over the target (re-aimed
@@ -183,12 +183,16 @@ class FoldingExpert:
 
     def _spread_due(self, scene: FoldingScene, verts: np.ndarray, begun: list[int]) -> bool:
         """Whether the garment is to be spread now: a spread under way (an arm spreading holds its hang
-        keypoint) goes on; otherwise one begins when no stage is under way and the garment is spoilt."""
+        keypoint) goes on; otherwise one begins when the garment is spoilt and no fold has begun."""
         g = scene.task.garment
         if any(self._job_of(a) == "spread" and g.keypoint(name) in scene.layers(a)
                for a, name in zip(ARMS, g.hang, strict=True)):
             return True
-        return not begun and spoilt(scene.task, verts, scene.layouts, self.config.spread_at)
+        # A garment whose first fold has come some way is not spread: that fold would be undone, and a fold
+        # drags its anchors (the shirt's sleeves pull the neckline 5-6 cm) on its way.
+        first = scene.task.stages[0]
+        folding = any(self._folded(scene, verts, m, scene.layouts[0]) >= self.config.started_at for m in first)
+        return not begun and not folding and spoilt(scene.task, verts, scene.layouts, self.config.spread_at)
 
     def _begun(self, scene: FoldingScene) -> list[int]:
         """The stages under way: one of whose keypoints an arm working on that stage holds."""
