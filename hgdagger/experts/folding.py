@@ -65,7 +65,7 @@ class ExpertConfig:
     restore_at: float = 0.02  # an anchor corner further than this from its reference place is put back
     done_margin: float = 0.0  # a laid corner this far inside the task's tolerance needs no more work
     started_at: float = 0.3  # share of the way to its target after which a fold counts as under way
-    spread_at: float = 0.05  # a keypoint the first stage leaves in place this far off: spread the garment
+    spread_at: float = 0.05  # a keypoint that no stage moves this far off its flat place: spread the garment
     hang_clearance: float = 0.04  # m between the table and the garment hung to be spread
     spread_speed: float = 0.1  # m/s along the slope that lays a hung garment down
     hang_stretch: float = 0.02  # m a hung garment stretches: the slope starts this much higher and draws it taut
@@ -431,8 +431,8 @@ class FoldingExpert:
     def _spread(self, st: _Arm, here: np.ndarray, path: HandPath, partner: _Arm, partner_holds: bool, t: float,
                 dt: float) -> tuple[np.ndarray, float, float]:
         """Hang the garment from the held keypoint (`here`, where it is now) and lay it down along `path`: wait
-        until the partner holds its own, rise straight up to the path's height, move over its start, wait for
-        the partner there, go down the slope no faster than the partner, and let go together."""
+        until the partner holds its own, rise and move over the path's start at once, hold still there until
+        the partner has arrived too, go down the slope no faster than the partner, and let go together."""
         cfg = self.config
         if st.phase not in SPREAD_PHASES:
             st.origin, st.progress = here.copy(), 0.0
@@ -447,7 +447,8 @@ class FoldingExpert:
             if np.linalg.norm(here - start) < 2 * cfg.reach_tol or t - st.since > 4.0:
                 self._enter(st, "poised", t)
             return start, 0.0, max(min(2 * cfg.spread_speed, 3 * np.linalg.norm(here - start)), 0.02)
-        if st.phase == "poised" and partner.phase in SPREAD_PHASES[2:] and t - st.since > cfg.settle_swing:
+        arrived = SPREAD_PHASES[SPREAD_PHASES.index("poised"):]
+        if st.phase == "poised" and partner.phase in arrived and t - st.since > cfg.settle_swing:
             self._enter(st, "lay", t)
         if st.phase == "poised":
             return start, 0.0, cfg.speed

@@ -1,9 +1,9 @@
 """Spreading a garment that is not flat enough to fold: when to, and the path the two hands take.
 
 A garment is spread by hanging it from the two keypoints of its back edge (`Garment.hang`, the left arm's and
-the right arm's) and laying it down while drawing it out: the hands rise until the garment hangs clear of the
-table, move over the place where its front edge lies when flat, and go down a straight slope to where the
-back edge lies, so that the cloth touches down front first and is drawn out flat behind them, at the flat
+the right arm's) and laying it down while drawing it out: the hands rise, until the garment hangs clear of
+the table, and move over the place where its front edge lies when flat; then they go down a straight slope
+to where the back edge lies, so that the cloth touches down front first and is drawn out flat behind them, at the flat
 layout the success check judges against. Plain arrays in, plain values out.
 """
 
