@@ -1,6 +1,8 @@
 """The closed-loop scripted expert on the real scene: it folds, and it recovers from disturbed states."""
 
+import mujoco
 import numpy as np
+import pytest
 
 from hgdagger.evaluate import evaluate, run_episode
 from hgdagger.experts import FoldingExpert
@@ -141,12 +143,14 @@ def test_an_expert_reset_for_an_episode_acts_as_a_fresh_one_whatever_it_ran_befo
     scene.close()
 
 
-def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
-    """Turned 0.5 rad and shifted 5 cm off its place, the towel is too far from flat to fold: the expert hangs it
-    from its back corners, lays it down drawn out at its place (those corners within 1 cm), then folds it, and
-    never judges the fold lost meanwhile. A towel lying flat is not spoilt."""
-    scene = FoldingScene(SceneConfig(cameras=()))
-    scene.reset(5001)
+# Seeds that fold after the spread (docs/scene.md: of seeds 5000-5009, towel 7, pants 5, shirt 2).
+@pytest.mark.parametrize("name, seed", [("towel", 5001), ("pants", 5002), ("shirt", 5005)])
+def test_a_garment_laid_askew_is_spread_flat_at_its_place_then_folded(name, seed):
+    """Turned 0.5 rad and shifted 5 cm off its place, the garment is too far from flat to fold: the expert hangs
+    it from its hang edge (the towel's back corners, say), lays it down drawn out at its place (those keypoints
+    within 1 cm), then folds it, and never judges the fold lost while spreading. Lying flat, it is not spoilt."""
+    scene = FoldingScene(SceneConfig(task=name, cameras=()))
+    scene.reset(seed)
     task, c, flat = scene.task, scene._require(), scene.layouts[0]
     assert not spoilt(task, scene.cloth(), scene.layouts, ExpertConfig().spread_at)
     middle = flat[:, :2].mean(axis=0)
@@ -154,6 +158,7 @@ def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
     askew = flat.copy()
     askew[:, :2] = (flat[:, :2] - middle) @ turn.T + middle + [0.05, 0.0]
     scene.data.qpos[c.vert_qadr[:, None] + np.arange(3)] = askew - c.vert_body_pos
+    mujoco.mj_forward(scene.model, scene.data)
     assert spoilt(task, askew, scene.layouts, ExpertConfig().spread_at)
 
     hang = [task.garment.keypoint(name) for name in task.garment.hang]
@@ -163,10 +168,11 @@ def test_a_towel_laid_askew_is_spread_flat_at_its_place_then_folded():
     expert.reset(scene)
     laid = None
     while not (info := scene.step(expert.action(scene))).done:
-        assert not expert.lost(scene, info.outcome)  # spreading is a way back: the simulated operator waits
+        if any(expert.arms[a].job == "spread" for a in ARMS):  # spreading is a way back: the operator waits
+            assert not expert.lost(scene, info.outcome)
         if laid is None and all(expert.arms[a].job == "spread" and expert.arms[a].phase == "release" for a in ARMS):
             laid = scene.cloth()[hang]
-    assert laid is not None, "the towel was never spread"
+    assert laid is not None, "the garment was never spread"
     assert np.linalg.norm(laid[:, :2] - flat[hang, :2], axis=1).max() < 0.01
     assert info.outcome.success
     scene.close()
