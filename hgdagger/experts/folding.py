@@ -233,10 +233,11 @@ class FoldingExpert:
         task, verts = scene.task, scene.cloth()
         g = task.garment
         layouts = scene.layouts
-        if self._spread_due(scene, verts, self._begun(scene)):
+        begun = self._begun(scene)
+        if self._spread_due(scene, verts, begun):
             return False  # spreading is its way back
         done = self._done(scene, verts)
-        later = max([*self._begun(scene), *(k for k, d in enumerate(done) if d)], default=-1)
+        later = max([*begun, *(k for k, d in enumerate(done) if d)], default=-1)
         for k, stage in enumerate(task.stages):
             if k < later:
                 continue
@@ -416,6 +417,13 @@ class FoldingExpert:
             if st.angle <= 0.0 and np.linalg.norm(here - point) < 2 * cfg.reach_tol:
                 self._enter(st, "settle", t)
             return point, 0.0, cfg.speed
+        return self._let_go(st, here, place, ready, t)
+
+    def _let_go(self, st: _Arm, here: np.ndarray, place: np.ndarray, ready: bool, t: float
+                ) -> tuple[np.ndarray, float, float]:
+        """The end of a carry or a spread: settle on `place`, and once every partner has too (`ready`), rise a
+        little still closed, then open there."""
+        cfg = self.config
         if st.phase == "settle":
             if ready and (np.linalg.norm(here - place) < cfg.reach_tol or t - st.since > 1.0):
                 self._enter(st, "lift", t)
@@ -461,17 +469,7 @@ class FoldingExpert:
             if st.progress >= 1.0:
                 self._enter(st, "settle", t)
             return touch + (end - touch) * st.progress, 0.0, cfg.speed
-        ready = partner.phase in CARRY_PHASES[1:]
-        above = end + [0, 0, cfg.release_lift]
-        if st.phase == "settle":
-            if ready and (np.linalg.norm(here - end) < cfg.reach_tol or t - st.since > 1.0):
-                self._enter(st, "lift", t)
-            return end, 0.0, cfg.speed * 0.3
-        if st.phase == "lift":
-            if here[2] > above[2] - 0.003 or t - st.since > 0.3:
-                self._enter(st, "release", t)
-            return above, 0.0, cfg.speed * 0.3
-        return above, 1.0, cfg.speed * 0.3
+        return self._let_go(st, here, end, partner.phase in CARRY_PHASES[1:], t)
 
     def _retreat(self, arm: str, st: _Arm, here: np.ndarray) -> np.ndarray:
         if st.phase != "back":

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hgdagger.scene.garments import Task
+from hgdagger.scene.mjcf import ARMS
 
 
 class HandPath(NamedTuple):
@@ -27,8 +28,9 @@ class HandPath(NamedTuple):
 def fixed_keypoints(task: Task, layouts: list[np.ndarray]) -> list[int]:
     """The keypoints (vertex ids) that no stage moves: they lie at the same place in every ideal layout."""
     g = task.garment
-    ids = [g.keypoint(name) for name in g.keypoints()]
-    return [v for v in ids if all(np.allclose(layout[v, :2], layouts[0][v, :2]) for layout in layouts)]
+    ids = np.array([g.keypoint(name) for name in g.keypoints()])
+    moved = np.linalg.norm(np.stack(layouts)[:, ids, :2] - layouts[0][ids, :2], axis=-1).max(axis=0)
+    return ids[moved < 1e-9].tolist()
 
 
 def spoilt(task: Task, verts: np.ndarray, layouts: list[np.ndarray], limit: float) -> bool:
@@ -43,8 +45,8 @@ def hand_paths(task: Task, flat: np.ndarray, clearance: float) -> dict[str, Hand
     """Per arm, the spreading path over the `flat` layout (N, 3): the hands hang the garment `clearance` (m)
     above the table and lay it along the direction from its middle to its hang edge."""
     g = task.garment
-    hang = {"left": g.keypoint(g.hang[0]), "right": g.keypoint(g.hang[1])}
-    p, q = flat[hang["left"], :2], flat[hang["right"], :2]
+    hang = {arm: g.keypoint(name) for arm, name in zip(ARMS, g.hang, strict=True)}
+    p, q = (flat[v, :2] for v in hang.values())
     edge = (q - p) / max(float(np.linalg.norm(q - p)), 1e-9)
     back = np.array([-edge[1], edge[0]])
     if (p + q) / 2 @ back < flat[:, :2].mean(axis=0) @ back:
