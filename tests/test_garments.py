@@ -8,7 +8,7 @@ from hgdagger.errors import UsageError
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene import FoldingScene, SceneConfig, get_task
 from hgdagger.scene.garments import GARMENTS, TOWEL, Garment
-from hgdagger.scene.metrics import flat_layout, fold_outcome, folded_layout, staged_layouts
+from hgdagger.scene.metrics import flat_layout, fold_outcome, folded_layout, shape_iou, staged_layouts
 from hgdagger.scene.mjcf import build_mjcf
 
 
@@ -82,6 +82,22 @@ def test_a_multi_stage_fold_counts_its_stages_and_needs_the_ideal_shape():
     torn[middle, 1] -= 0.12
     out = fold_outcome(task, torn, flat, holding=False)
     assert max(out.errors) < 1e-9 and out.shape_iou < task.shape_iou and not out.success
+
+
+@pytest.mark.parametrize("name", ["skirt", "pants", "towel"])
+def test_a_fold_lying_whole_a_little_off_its_place_is_judged_by_its_shape(name):
+    """The targets may lie task.drift off their ideal places; the overlap then compares the shape, not the
+    place: a small folded piece moved 2 cm overlaps its ideal place by less than the 0.8 asked."""
+    task = get_task(name)
+    flat = flat_layout(task, yaw=0.1)
+    done = folded_layout(task, flat)
+    moved = done + [0.0, 0.02, 0.0]
+    out = fold_outcome(task, moved, flat, holding=False)
+    assert out.success and out.shape_iou > 0.95
+    if name != "towel":
+        assert shape_iou(task.garment.triangles(), moved, done) < task.shape_iou
+    beyond = fold_outcome(task, done + [0.0, 0.05, 0.0], flat, holding=False)
+    assert not beyond.success
 
 
 def test_a_pinch_on_a_folded_stack_holds_every_layer():

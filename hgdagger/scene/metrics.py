@@ -6,7 +6,7 @@ A fold succeeds when, with both grippers released and the whole cloth on the tab
 - the last stage's targets lie within `task.drift` of their places in the ideal folded layout, and keep
   `task.width_kept` of their spacing there (a fold that drags or narrows the piece fails);
 - the piece's top-down area overlaps the ideal folded shape's by at least `task.shape_iou` (intersection
-  over union).
+  over union), the ideal shape first moved onto the cloth by up to `task.drift` (the place is judged above).
 The ideal layouts start from the flat reference layout (where the episode's seed put the garment; with a
 crumple drop, the flat layout above which it was dropped) and fold it stage by stage: each move mirrors the
 vertices on its grasp side across the perpendicular bisector of its grasp and target keypoints. So the
@@ -108,7 +108,9 @@ def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: 
     success = not holding and table and current is None and drift <= task.drift and width_ratio >= task.width_kept
     iou = None
     if success:
-        iou = shape_iou(g.triangles(), verts, layouts[-1])
+        # Where the folded piece lies is judged above (its targets within task.drift of their ideal places):
+        # the overlap judges its shape, so the ideal shape is first moved as far onto the cloth.
+        iou = shape_iou(g.triangles(), verts, layouts[-1], align=task.drift)
         success = iou >= task.shape_iou
     progress = 1.0 if success else min(float(np.mean(stage_closeness)), 0.99)
     return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table, iou, k)
@@ -129,13 +131,21 @@ def _covered(tris: np.ndarray, verts: np.ndarray, points: np.ndarray) -> np.ndar
     return inside
 
 
-def shape_iou(tris: np.ndarray, verts: np.ndarray, ideal: np.ndarray, cell: float = IOU_CELL) -> float:
-    """Intersection over union of the top-down areas of the cloth in two states (same triangles)."""
+def shape_iou(tris: np.ndarray, verts: np.ndarray, ideal: np.ndarray, cell: float = IOU_CELL,
+              align: float = 0.0) -> float:
+    """Intersection over union of the top-down areas of the cloth in two states (same triangles).
+
+    With `align` > 0 (m) the ideal area is first moved, by up to that far, so that its centroid lies on the
+    cloth's: the shape alone is compared, not where it lies."""
     both = np.concatenate([verts[:, :2], ideal[:, :2]])
-    lo, hi = both.min(axis=0), both.max(axis=0)
+    lo, hi = both.min(axis=0) - align, both.max(axis=0) + align
     xs, ys = (np.arange(lo[k] + cell / 2, hi[k], cell) for k in range(2))
     points = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
     now, want = _covered(tris, verts, points), _covered(tris, ideal, points)
+    if align > 0 and now.any() and want.any():
+        shift = points[now].mean(axis=0) - points[want].mean(axis=0)
+        shift *= min(1.0, align / max(float(np.linalg.norm(shift)), 1e-12))
+        want = _covered(tris, ideal + [*shift, 0.0], points)
     union = int(np.sum(now | want))
     return float(np.sum(now & want)) / union if union else 0.0
 
