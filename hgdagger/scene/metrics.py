@@ -116,18 +116,24 @@ def fold_outcome(task: Task, verts: np.ndarray, reference: np.ndarray, holding: 
     return FoldOutcome(success, progress, tuple(errors), drift, width_ratio, table, iou, k)
 
 
-def _covered(tris: np.ndarray, verts: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Which of `points` (P, 2) lie inside at least one triangle `tris` (F, 3) of `verts` seen from above."""
-    inside = np.zeros(len(points), dtype=bool)
-    a, b, c = (verts[tris[:, k], :2] for k in range(3))
-    for pa, pb, pc in zip(a, b, c, strict=True):
-        d = (pb[0] - pa[0]) * (pc[1] - pa[1]) - (pb[1] - pa[1]) * (pc[0] - pa[0])
-        if abs(d) < 1e-12:
-            continue
-        rel = points - pa
-        u = (rel[:, 0] * (pc[1] - pa[1]) - rel[:, 1] * (pc[0] - pa[0])) / d
-        v = (rel[:, 1] * (pb[0] - pa[0]) - rel[:, 0] * (pb[1] - pa[1])) / d
-        inside |= (u >= 0) & (v >= 0) & (u + v <= 1)
+def _covered(tris: np.ndarray, verts: np.ndarray, lo: np.ndarray, cell: float, shape: tuple[int, int]) -> np.ndarray:
+    """Which cells of a grid (`shape` cells of `cell` m from `lo`, tested at their centres) lie inside at least
+    one triangle `tris` (F, 3) of `verts` seen from above; each triangle is tested over its bounding box."""
+    corners = verts[tris, :2]  # (F, 3, 2)
+    first = np.floor((corners.min(axis=1) - lo) / cell - 0.5).astype(int)
+    span = int(np.max(np.ceil((corners.max(axis=1) - lo) / cell - 0.5).astype(int) + 1 - first, initial=0))
+    steps = np.arange(span)
+    i = first[:, 0, None, None] + steps[None, :, None]  # (F, span, 1): cell rows of each box
+    j = first[:, 1, None, None] + steps[None, None, :]  # (F, 1, span)
+    pa, pb, pc = (corners[:, k, :, None, None] for k in range(3))  # (F, 2, 1, 1)
+    x, y = lo[0] + (i + 0.5) * cell - pa[:, 0], lo[1] + (j + 0.5) * cell - pa[:, 1]
+    d = (pb[:, 0] - pa[:, 0]) * (pc[:, 1] - pa[:, 1]) - (pb[:, 1] - pa[:, 1]) * (pc[:, 0] - pa[:, 0])
+    d = np.where(np.abs(d) < 1e-12, np.nan, d)  # a degenerate triangle covers nothing
+    u = (x * (pc[:, 1] - pa[:, 1]) - y * (pc[:, 0] - pa[:, 0])) / d
+    v = (y * (pb[:, 0] - pa[:, 0]) - x * (pb[:, 1] - pa[:, 1])) / d
+    hit = (u >= 0) & (v >= 0) & (u + v <= 1) & (i >= 0) & (i < shape[0]) & (j >= 0) & (j < shape[1])
+    inside = np.zeros(shape, dtype=bool)
+    inside[np.broadcast_to(i, hit.shape)[hit], np.broadcast_to(j, hit.shape)[hit]] = True
     return inside
 
 
@@ -139,13 +145,12 @@ def shape_iou(tris: np.ndarray, verts: np.ndarray, ideal: np.ndarray, cell: floa
     cloth's: the shape alone is compared, not where it lies."""
     both = np.concatenate([verts[:, :2], ideal[:, :2]])
     lo, hi = both.min(axis=0) - align, both.max(axis=0) + align
-    xs, ys = (np.arange(lo[k] + cell / 2, hi[k], cell) for k in range(2))
-    points = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
-    now, want = _covered(tris, verts, points), _covered(tris, ideal, points)
+    shape = tuple(len(np.arange(lo[k] + cell / 2, hi[k], cell)) for k in range(2))
+    now, want = _covered(tris, verts, lo, cell, shape), _covered(tris, ideal, lo, cell, shape)
     if align > 0 and now.any() and want.any():
-        shift = points[now].mean(axis=0) - points[want].mean(axis=0)
+        shift = (np.argwhere(now).mean(axis=0) - np.argwhere(want).mean(axis=0)) * cell
         shift *= min(1.0, align / max(float(np.linalg.norm(shift)), 1e-12))
-        want = _covered(tris, ideal + [*shift, 0.0], points)
+        want = _covered(tris, ideal + [*shift, 0.0], lo, cell, shape)
     union = int(np.sum(now | want))
     return float(np.sum(now & want)) / union if union else 0.0
 
