@@ -94,8 +94,7 @@ def test_a_fold_lying_whole_a_little_off_its_place_is_judged_by_its_shape(name):
     moved = done + [0.0, 0.02, 0.0]
     out = fold_outcome(task, moved, flat, holding=False)
     assert out.success and out.shape_iou > 0.95
-    if name != "towel":
-        assert shape_iou(task.garment.triangles(), moved, done) < task.shape_iou
+    assert shape_iou(task.garment.triangles(), moved, done) < task.shape_iou
     beyond = fold_outcome(task, done + [0.0, 0.05, 0.0], flat, holding=False)
     assert not beyond.success
 
