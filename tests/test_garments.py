@@ -122,10 +122,10 @@ def test_a_pinch_on_a_folded_stack_holds_every_layer():
     scene.close()
 
 
-# Each seed folds only since 2026-12-21: shirt 5001 since its sleeves are grasped at their top corners, pants
-# 5003 and skirt 5001 since their one-armed second fold grasps the stack one vertex in from its corner (at the
-# corner, pants 5003 lost the waist pair and skirt 5001 ended at IoU 0.75).
-@pytest.mark.parametrize("name, seed", [("shirt", 5001), ("pants", 5003), ("skirt", 5001)])
+# Each seed folds only since 2026-12-21: shirt 5001 since its sleeves are grasped at their top corners, skirt
+# 5001 since its one-armed second fold grasps the stack one vertex in from its corner (at the corner it ended at
+# IoU 0.75). Pants 5001 folds on the overlapping tiles (2026-12-22; pants 5003 did on tiles edge to edge).
+@pytest.mark.parametrize("name, seed", [("shirt", 5001), ("pants", 5001), ("skirt", 5001)])
 def test_the_expert_folds_a_garment_stage_by_stage(name, seed):
     """A seed each that the expert folds (docs/scene.md has its rates): the first stage is laid before the
     second begins, and the fold ends judged a success with the ideal shape."""

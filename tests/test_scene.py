@@ -1,5 +1,6 @@
 """The folding scene on the real MuJoCo model: reset, observation, grasp model, blow-up, bad input."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -7,7 +8,7 @@ from hgdagger.errors import UsageError
 from hgdagger.experts.folding import FoldingExpert
 from hgdagger.kinematics import BimanualIK, PinchTarget, top_down
 from hgdagger.scene import STATE_DIM, FoldingScene, SceneConfig
-from hgdagger.scene.metrics import on_table
+from hgdagger.scene.metrics import on_table, shape_iou
 from hgdagger.scene.mjcf import ARMS, CATCH_DEPTH, CLOTH_RADIUS
 
 
@@ -122,8 +123,8 @@ def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at:
 
 
 @pytest.mark.parametrize(("task", "seed", "joints", "at"), [
-    # Undamped, pants seed 5015 blows up at 12.86 s.
-    ("pants", 5015, ("shoulder", "elbow", "wrist_rotate"), 12.2),
+    # Undamped, pants seed 5008 blows up at 11.40 s (seed 5015 did at 12.86 s on the tiles laid edge to edge).
+    ("pants", 5008, ("shoulder", "elbow", "wrist_rotate"), 10.8),
 ])
 def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up(task, seed, joints, at):
     """Undamped, the episode blows up within a second of `at`; the same state with the scene's damping
@@ -135,16 +136,47 @@ def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up
     assert runs == {False: True, True: False}
 
 
-def test_a_vertex_pressed_between_two_tiles_is_caught_below_the_table_top():
-    """Skirt seed 5152 (its wrists undamped): at 13.9 s a vertex goes 2.7 cm down between the tiles without the
-    catch plane (with the skirt's earlier fold, seed 5156 at 15.1 s: once it fell on until the scene counted a
-    blow-up); with the plane it stays within the plane's depth."""
-    lowest = {catch: _run_the_expert("skirt", 5152, ("wrist_rotate",), np.inf, 14.1, catch=catch)[1]
-              for catch in (False, True)}
-    if lowest[False] > -0.02:
-        pytest.skip("this machine's arithmetic did not press skirt seed 5152's vertex between the tiles")
-    # Pressed by a finger, a vertex may sink into the soft plane (1 cm down) by up to its own radius, no further.
-    assert lowest[False] < -0.02 and lowest[True] > -(CATCH_DEPTH + CLOTH_RADIUS), lowest
+def _at_a_seam(depth: float = 0.0, press: float = 0.0, catch: bool = True) -> float:
+    """A flat towel moved so that one vertex lies on the seam between two tiles, that vertex put `depth` (m)
+    under the table's top (if any) and pressed down by `press` N for 0.5 s, then left alone for 0.5 s (without the catch
+    plane if not `catch`): the vertex's height then."""
+    scene = FoldingScene(SceneConfig(task="towel", cameras=()))
+    scene.reset(0)
+    m, d, c = scene.model, scene.data, scene._require()
+    if not catch:
+        plane = m.geom("table_catch").id
+        m.geom_contype[plane] = m.geom_conaffinity[plane] = 0
+    seam_y = (d.body("tile_5_3").xpos[1] + d.body("tile_5_4").xpos[1]) / 2
+    v = scene.task.garment.vertex((3, 4))
+    verts = scene.cloth()
+    verts[:, :2] += np.array([d.body("tile_5_3").xpos[0], seam_y]) - verts[v, :2]
+    if depth:
+        verts[v, 2] = -depth
+    d.qpos[c.vert_qadr[:, None] + np.arange(3)] = verts - c.vert_body_pos
+    mujoco.mj_forward(m, d)
+    body = m.flex_vertbodyid[m.flex_vertadr[0] + v]
+    d.xfrc_applied[body, 2] = -press
+    while scene.t < 0.5:
+        scene.step(scene.command)
+    d.xfrc_applied[body, 2] = 0.0
+    while scene.t < 1.0:
+        scene.step(scene.command)
+    height = float(scene.cloth()[v, 2])
+    scene.close()
+    return height
+
+
+def test_a_vertex_sunk_at_a_seam_between_tiles_comes_back_up_to_the_top():
+    """2 mm under the top, the overlapping tiles push it back up. Tiles laid edge to edge pushed it sideways
+    from both sides and held it there: a crumple drop left 3-4 vertices of every towel so."""
+    assert _at_a_seam(depth=0.002) > CLOTH_RADIUS - 0.001
+
+
+def test_a_vertex_pressed_down_between_tiles_is_brought_back_up_by_the_catch_plane():
+    """Pressed 4 cm down (1 N for 0.5 s; a finger did so to skirt seeds 5152 and 5156), past the tiles' overlap,
+    where both push it sideways: let go, it is back on the top, and without the catch plane it stays under."""
+    assert _at_a_seam(press=1.0) > CLOTH_RADIUS - 0.001
+    assert _at_a_seam(press=1.0, catch=False) < -CATCH_DEPTH
 
 
 def test_nan_action_is_refused(scene):
@@ -166,13 +198,20 @@ def test_time_limit_ends_an_idle_episode():
     s.close()
 
 
-def test_crumple_drops_the_cloth_into_a_non_flat_state():
-    s = FoldingScene(SceneConfig(crumple=True))
-    s.reset(4)
-    verts = s.cloth()
-    assert on_table(verts)
-    assert np.ptp(verts[:, 2]) > 0.005 or s.outcome().width_ratio < 0.97
-    s.close()
+@pytest.mark.parametrize("task", ["towel", "skirt"])
+def test_a_crumple_drop_leaves_the_cloth_folded_over_on_itself_on_the_table_top(task):
+    """Over six drops the top-down area overlaps the flat shape 0.8 or less at least once (the pleats fell
+    over), and every vertex lies on the table's top, none sunk between its tiles."""
+    scene = FoldingScene(SceneConfig(task=task, cameras=(), crumple=True))
+    tris = scene.task.garment.triangles()
+    overlaps = []
+    for seed in range(6):
+        scene.reset(seed)
+        verts = scene.cloth()
+        assert on_table(verts) and verts[:, 2].min() > CLOTH_RADIUS - 0.002, (seed, verts[:, 2].min())
+        overlaps.append(shape_iou(tris, verts, scene.reference))
+    assert min(overlaps) <= 0.8 and max(overlaps) < 1.0, overlaps
+    scene.close()
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,8 @@ import xml.etree.ElementTree as ET
 from importlib.resources import files
 from pathlib import Path
 
+import numpy as np
+
 from hgdagger.scene.config import SceneConfig
 from hgdagger.scene.garments import Garment
 from hgdagger.scene.grasp import LAYERS, grasp_name
@@ -29,8 +31,12 @@ TABLE_Y = 0.6
 TILE = 0.1  # m, tile edge
 # Deep tiles: a vertex pressed below the top is pushed back up, never out through a thin slab's bottom.
 TILE_DEPTH = 0.1
-# A vertex pressed into the seam between two tiles is pushed sideways by both and can slip down between them
-# (a skirt vertex did, 3 mm from a seam, and fell for 14 s); a plane this far below the top catches it.
+# Each tile reaches this far over its neighbours. Edge to edge, a vertex whose centre went below the top at a
+# seam was pushed sideways by both tiles and held there: a crumple drop left 3-4 vertices of every towel so
+# (docs/scene.md). Overlapping, a tile whose top is nearer than its sides pushes it back up.
+TILE_OVERLAP = 0.01
+# A vertex pressed deeper than that into a seam can slip down between the tiles (a skirt vertex did, 3 mm from
+# a seam, and fell for 14 s); a plane this far below the top catches it.
 CATCH_DEPTH = 0.01
 CLOTH_CENTER = (0.0, 0.5)
 CLOTH_HEIGHT = 0.006  # m, vertex centres above the table when flat (about the contact radius)
@@ -112,14 +118,20 @@ def _table(world: ET.Element) -> None:
     ET.SubElement(world, "geom", name="table_catch", type="plane", size=f"{hx} {hy} 0.01",
                   pos=f"0 {TABLE_Y} {-CATCH_DEPTH}", group="3", friction="1 0.005 0.0001")
     nx, ny = round(2 * hx / TILE), round(2 * hy / TILE)
-    tx, ty = 2 * hx / nx, 2 * hy / ny
-    for i in range(nx):
-        for j in range(ny):
-            x = -hx + (i + 0.5) * tx
-            y = TABLE_Y - hy + (j + 0.5) * ty
-            tile = ET.SubElement(world, "body", name=f"tile_{i}_{j}", pos=f"{x:.4f} {y:.4f} {-TILE_DEPTH / 2}")
-            ET.SubElement(tile, "geom", type="box", size=f"{tx / 2:.4f} {ty / 2:.4f} {TILE_DEPTH / 2}", group="3",
-                          friction="1 0.005 0.0001")
+    xs = _tile_spans(-hx, hx, nx)
+    ys = _tile_spans(TABLE_Y - hy, TABLE_Y + hy, ny)
+    for i, (x0, x1) in enumerate(xs):
+        for j, (y0, y1) in enumerate(ys):
+            pos = f"{(x0 + x1) / 2:.4f} {(y0 + y1) / 2:.4f} {-TILE_DEPTH / 2}"
+            tile = ET.SubElement(world, "body", name=f"tile_{i}_{j}", pos=pos)
+            ET.SubElement(tile, "geom", type="box", size=f"{(x1 - x0) / 2:.4f} {(y1 - y0) / 2:.4f} {TILE_DEPTH / 2}",
+                          group="3", friction="1 0.005 0.0001")
+
+
+def _tile_spans(lo: float, hi: float, n: int) -> list[tuple[float, float]]:
+    """`n` equal cells from `lo` to `hi`, each widened by TILE_OVERLAP on both sides within [lo, hi]."""
+    edges = np.linspace(lo, hi, n + 1)
+    return [(max(lo, a - TILE_OVERLAP), min(hi, b + TILE_OVERLAP)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
 
 
 def _cloth(world: ET.Element, garment: Garment, scale: float) -> None:

@@ -24,6 +24,8 @@ from hgdagger.scene.render import Cameras
 SCALES = 5  # discrete cloth sizes spanning 1 +- size_jitter
 MAX_SPEED = 50.0  # rad/s or m/s; any dof faster than this means the simulation has blown up
 CRUMPLE_HEIGHT = 0.12  # m
+CRUMPLE_SQUEEZE = (0.6, 0.8)  # share of its length a crumpled cloth keeps along its pleats' direction
+CRUMPLE_PERIOD = (0.06, 0.12)  # m, the pleats' period along that direction
 SETTLE_TIME = 1.0  # s of physics after a crumple drop, before the episode starts
 SUCCESS_HOLD = 0.5  # s a fold must stay successful (cloth settled after release) to end the episode
 
@@ -117,14 +119,24 @@ class FoldingScene:
         self._success_since: float | None = None
 
     def _crumpled(self, flat: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Lift the flat cloth and bend it by a smooth random height field, to be dropped and settled."""
+        """Lift the flat cloth, pleated along a random direction (a zigzag that keeps every length, shortening
+        the piece to `squeeze` of its length that way) and bent by a smooth random height field, to be dropped
+        and settled: the pleats fall over onto each other, so the cloth lies folded over on itself."""
         centre = flat[:, :2].mean(axis=0)
         rel = flat[:, :2] - centre
-        waves = rng.normal(0, 1, size=(3, 2))
-        phase = rng.uniform(0, 2 * np.pi, size=3)
-        z = sum(0.02 * np.sin(rel @ w * 12 + p) for w, p in zip(waves, phase, strict=True))
+        angle = rng.uniform(0, np.pi)
+        u = np.array([np.cos(angle), np.sin(angle)])
+        squeeze = rng.uniform(*CRUMPLE_SQUEEZE)
+        period = rng.uniform(*CRUMPLE_PERIOD)
+        along = rel @ u
+        phase = along / period + rng.uniform()
+        zigzag = period * np.abs(phase - np.floor(phase) - 0.5)  # slope +-1 along u
         lifted = flat.copy()
-        lifted[:, 2] = CRUMPLE_HEIGHT + z
+        lifted[:, :2] = flat[:, :2] - np.outer(along * (1 - squeeze), u)
+        waves = rng.normal(0, 1, size=(3, 2))
+        shift = rng.uniform(0, 2 * np.pi, size=3)
+        z = sum(0.02 * np.sin(rel @ w * 12 + p) for w, p in zip(waves, shift, strict=True))
+        lifted[:, 2] = CRUMPLE_HEIGHT + z + np.sqrt(1 - squeeze**2) * zigzag
         return lifted
 
     def _set_arm_qpos(self, q14: np.ndarray) -> None:
