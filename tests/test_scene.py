@@ -200,8 +200,9 @@ def test_time_limit_ends_an_idle_episode():
 
 @pytest.mark.parametrize("task", ["towel", "skirt"])
 def test_a_crumple_drop_leaves_the_cloth_folded_over_on_itself_on_the_table_top(task):
-    """Over six drops the top-down area overlaps the flat shape 0.8 or less at least once (the pleats fell
-    over), and every vertex lies on the table's top, none sunk between its tiles."""
+    """Over six drops the top-down area overlaps the flat shape under 0.88 at least once (the pleats fell over;
+    the drop without pleats overlapped 0.92-0.98), and every vertex lies on the table's top, none sunk between
+    its tiles."""
     scene = FoldingScene(SceneConfig(task=task, cameras=(), crumple=True))
     tris = scene.task.garment.triangles()
     overlaps = []
@@ -210,7 +211,7 @@ def test_a_crumple_drop_leaves_the_cloth_folded_over_on_itself_on_the_table_top(
         verts = scene.cloth()
         assert on_table(verts) and verts[:, 2].min() > CLOTH_RADIUS - 0.002, (seed, verts[:, 2].min())
         overlaps.append(shape_iou(tris, verts, scene.reference))
-    assert min(overlaps) <= 0.8 and max(overlaps) < 1.0, overlaps
+    assert min(overlaps) < 0.88 and max(overlaps) < 1.0, overlaps
     scene.close()
 
 
