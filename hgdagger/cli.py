@@ -70,7 +70,8 @@ def eval_(
     task: Annotated[str, typer.Option(help=TASKS_HELP)] = "towel",
     episodes: Annotated[int, typer.Option(min=1, help="Number of episodes (per task).")] = 10,
     seed: Annotated[int, typer.Option(help="Seed of the first episode; episode i uses seed + i.")] = 0,
-    crumple: Annotated[bool, typer.Option(help="Drop the cloth from a height before each episode.")] = False,
+    crumple: Annotated[bool, typer.Option(
+        help="Pleat the cloth and drop it from a height before each episode: it lies folded over on itself.")] = False,
     perturb: Annotated[float, typer.Option(min=0.0, help="Seconds of random arm motion before the policy.")] = 0.0,
     image_size: Annotated[str, typer.Option(help="Camera image HEIGHTxWIDTH.")] = "240x320",
     time_limit: Annotated[float | None, typer.Option(help=TIME_LIMIT_HELP)] = None,

@@ -28,7 +28,7 @@ class SceneConfig:
     solver: str = "Newton"
     iterations: int = 100
     tolerance: float = 1e-6
-    crumple: bool = False  # drop the cloth from a height before the episode starts
+    crumple: bool = False  # pleat the cloth and drop it from a height before the episode starts
     time_limit: float | None = None  # s of simulated time per episode; None: the task's own (Task.time_limit)
     visual_keep: float = 0.1  # share of visual-mesh faces kept by decimation (1.0 = shipped meshes)
     position_jitter: float = 0.03  # m, uniform in x and y
