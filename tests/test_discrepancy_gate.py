@@ -189,7 +189,9 @@ def test_with_early_release_the_gate_takes_over_a_plan_that_lets_go_short_before
     # follows them), too late; reading the plan, the gate takes over before the open, and its hands fold.
     policy = LetsGoShort(scene, cut=0.6)
     at, reason = first_takeover(scene, policy, "discrepancy", threshold=1.0, early_release=0.02)
-    assert reason == "early release" and policy.lets_go_at - 0.1 < at < policy.lets_go_at, (at, policy.lets_go_at)
+    # Decided at `lets_go_at` at the latest: before that tick's action, the first that opens. (The executor's plan
+    # ramps the opening up over its next 0.1 s; where it crosses the release level depends on the replan phase.)
+    assert reason == "early release" and policy.lets_go_at - 0.1 < at <= policy.lets_go_at, (at, policy.lets_go_at)
     late, backstop = first_takeover(scene, policy, "discrepancy", threshold=1.0)
     assert backstop != "early release" and (late is None or late > policy.lets_go_at)
     operator = simulated_operator("discrepancy", CONFIG, discrepancy=DiscrepancyConfig(threshold=1.0,

@@ -72,7 +72,7 @@ def test_a_clean_two_stage_fold_is_never_judged_lost():
     judged against the first stage's layout, a clean fold was 'lost' for 2.3 s, and the operator gave up."""
     scene = FoldingScene(SceneConfig(task="pants", cameras=()))
     expert = FoldingExpert(scene_config=scene.config)
-    scene.reset(5003)
+    scene.reset(5001)  # a seed the expert folds (5003 did on the tiles laid edge to edge)
     expert.reset(scene)
     while not (info := scene.step(expert.action(scene))).done:
         assert not expert.lost(scene, info.outcome), scene.t

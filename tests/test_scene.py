@@ -94,11 +94,9 @@ def test_blow_up_ends_the_episode_as_failed_without_raising(scene):
     assert not info.outcome.success
 
 
-def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at: float, until: float,
-                    catch: bool = True) -> tuple[bool, float]:
-    """The expert's episode with the damping of the `undamped` joints removed (gym-aloha ships none) and put
-    back at `restore_at` s (never if that is past `until`), without the catch plane if not `catch`, run to
-    `until` s: whether it blew up, and the lowest any cloth vertex went."""
+def _blows_up(task: str, seed: int, undamped: tuple[str, ...], restore_at: float, until: float) -> bool:
+    """Whether the expert's episode blows up by `until` s, with the damping of the `undamped` joints removed
+    (gym-aloha ships none) and put back at `restore_at` s (never if that is past `until`)."""
     scene = FoldingScene(SceneConfig(task=task, cameras=()))
     scene.reset(seed)
     m = scene.model
@@ -106,20 +104,15 @@ def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at:
     damping = m.dof_damping[dofs].copy()
     assert np.all(damping > 0)
     m.dof_damping[dofs] = 0.0
-    if not catch:
-        plane = m.geom("table_catch").id
-        m.geom_contype[plane] = m.geom_conaffinity[plane] = 0
     expert = FoldingExpert(scene_config=scene.config)
     expert.reset(scene)
-    lowest = 0.0
     for t, restore in ((restore_at, True), (until, False)):
         while scene.t < min(t, until) - 1e-9 and not scene.blown_up:
             scene.step(expert.action(scene))
-            lowest = min(lowest, float(scene.cloth()[:, 2].min()))
         if restore:
             m.dof_damping[dofs] = damping
     scene.close()
-    return scene.blown_up, lowest
+    return scene.blown_up
 
 
 @pytest.mark.parametrize(("task", "seed", "joints", "at"), [
@@ -129,8 +122,7 @@ def _run_the_expert(task: str, seed: int, undamped: tuple[str, ...], restore_at:
 def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up(task, seed, joints, at):
     """Undamped, the episode blows up within a second of `at`; the same state with the scene's damping
     restored there goes on for that second unharmed."""
-    runs = {restore: _run_the_expert(task, seed, joints, at if restore else np.inf, at + 1.0)[0]
-            for restore in (False, True)}
+    runs = {restore: _blows_up(task, seed, joints, at if restore else np.inf, at + 1.0) for restore in (False, True)}
     if not runs[False]:
         pytest.skip(f"this machine's arithmetic did not reach the undamped blow-up of {task} seed {seed}")
     assert runs == {False: True, True: False}
