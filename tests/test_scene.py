@@ -130,8 +130,8 @@ def test_the_damped_arms_ride_out_the_oscillation_that_blew_the_undamped_ones_up
 
 def _at_a_seam(depth: float = 0.0, press: float = 0.0, catch: bool = True) -> float:
     """A flat towel moved so that one vertex lies on the seam between two tiles, that vertex put `depth` (m)
-    under the table's top (if any) and pressed down by `press` N for 0.5 s, then left alone for 0.5 s (without the catch
-    plane if not `catch`): the vertex's height then."""
+    under the table's top (if any) and pressed down by `press` N for 0.5 s, then left alone for 0.5 s (without
+    the catch plane if not `catch`): the vertex's height then."""
     scene = FoldingScene(SceneConfig(task="towel", cameras=()))
     scene.reset(0)
     m, d, c = scene.model, scene.data, scene._require()
@@ -160,13 +160,14 @@ def _at_a_seam(depth: float = 0.0, press: float = 0.0, catch: bool = True) -> fl
 
 def test_a_vertex_sunk_at_a_seam_between_tiles_comes_back_up_to_the_top():
     """2 mm under the top, the overlapping tiles push it back up. Tiles laid edge to edge pushed it sideways
-    from both sides and held it there: a crumple drop left 3-4 vertices of every towel so."""
+    from both sides and held it there: a crumple drop left 1-11 vertices of every towel so."""
     assert _at_a_seam(depth=0.002) > CLOTH_RADIUS - 0.001
 
 
 def test_a_vertex_pressed_down_between_tiles_is_brought_back_up_by_the_catch_plane():
-    """Pressed 4 cm down (1 N for 0.5 s; a finger did so to skirt seeds 5152 and 5156), past the tiles' overlap,
-    where both push it sideways: let go, it is back on the top, and without the catch plane it stays under."""
+    """Pressed 4 cm down (1 N for 0.5 s; a finger pressed skirt vertices between tiles in seeds 5152 and 5156),
+    past the tiles' overlap, where both push it sideways: let go, it is back on the top, and without the catch
+    plane it stays under."""
     assert _at_a_seam(press=1.0) > CLOTH_RADIUS - 0.001
     assert _at_a_seam(press=1.0, catch=False) < -CATCH_DEPTH
 

@@ -32,7 +32,7 @@ TILE = 0.1  # m, tile edge
 # Deep tiles: a vertex pressed below the top is pushed back up, never out through a thin slab's bottom.
 TILE_DEPTH = 0.1
 # Each tile reaches this far over its neighbours. Edge to edge, a vertex whose centre went below the top at a
-# seam was pushed sideways by both tiles and held there: a crumple drop left 3-4 vertices of every towel so
+# seam was pushed sideways by both tiles and held there: a crumple drop left 1-11 vertices of every towel so
 # (docs/scene.md). Overlapping, a tile whose top is nearer than its sides pushes it back up.
 TILE_OVERLAP = 0.01
 # A vertex pressed deeper than that into a seam can slip down between the tiles (a skirt vertex did, 3 mm from
