@@ -143,8 +143,8 @@ def test_an_expert_reset_for_an_episode_acts_as_a_fresh_one_whatever_it_ran_befo
     scene.close()
 
 
-# Seeds that fold after the spread (docs/scene.md: of seeds 5000-5009, towel 7, pants 4, shirt 3).
-@pytest.mark.parametrize("name, seed", [("towel", 5001), ("pants", 5003), ("shirt", 5001)])
+# Seeds that fold after the spread (docs/scene.md: of seeds 5000-5009, towel 7, pants 4, shirt 5).
+@pytest.mark.parametrize("name, seed", [("towel", 5001), ("pants", 5003), ("shirt", 5002)])
 def test_a_garment_laid_askew_is_spread_flat_at_its_place_then_folded(name, seed):
     """Turned 0.5 rad and shifted 5 cm off its place, the garment is too far from flat to fold: the expert hangs
     it from its hang edge (the towel's back corners, say), lays it down drawn out at its place (those keypoints

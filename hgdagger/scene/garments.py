@@ -156,13 +156,14 @@ class Task:
 
 TOWEL = Garment(name="towel", size=(0.30, 0.26), count=(8, 8))
 
-# A short-sleeved shirt, hem at the front: a body of 8 x 7 cells, a 2 x 3-cell sleeve at each shoulder. The
+# A short-sleeved shirt, hem at the front: a body of 8 x 6 cells, a 2 x 3-cell sleeve at each shoulder. The
 # body is wide enough that the folded sleeves' tips lie 4 cells apart: at 2 (a body of 6) the grippers laying
-# them collided.
+# them collided. An even number of cells from hem to shoulder puts the hem fold's crease on a row of vertices:
+# across an odd number it falls between two rows, where one edge must stand upright (docs/scene.md).
 SHIRT = Garment(
-    name="shirt", size=(0.42, 0.245), count=(13, 8), cut=((0, 0, 2, 4), (10, 0, 12, 4)), rgba=(0.25, 0.45, 0.8, 1),
-    points=(("left_hem", (2, 0)), ("right_hem", (10, 0)), ("left_shoulder", (2, 7)), ("right_shoulder", (10, 7)),
-            ("left_sleeve", (0, 7)), ("right_sleeve", (12, 7)), ("left_chest", (4, 7)), ("right_chest", (8, 7)),
+    name="shirt", size=(0.42, 0.245), count=(13, 7), cut=((0, 0, 2, 3), (10, 0, 12, 3)), rgba=(0.25, 0.45, 0.8, 1),
+    points=(("left_hem", (2, 0)), ("right_hem", (10, 0)), ("left_shoulder", (2, 6)), ("right_shoulder", (10, 6)),
+            ("left_sleeve", (0, 6)), ("right_sleeve", (12, 6)), ("left_chest", (4, 6)), ("right_chest", (8, 6)),
             ("centre", (6, 3))),
     hang=("left_sleeve", "right_sleeve"),
 )
