@@ -157,9 +157,10 @@ class Task:
 TOWEL = Garment(name="towel", size=(0.30, 0.26), count=(8, 8))
 
 # A short-sleeved shirt, hem at the front: a body of 8 x 6 cells, a 2 x 3-cell sleeve at each shoulder. The
-# body is wide enough that the folded sleeves' tips lie 4 cells apart: at 2 (a body of 6) the grippers laying
-# them collided. An even number of cells from hem to shoulder puts the hem fold's crease on a row of vertices:
-# across an odd number it falls between two rows, where one edge must stand upright (docs/scene.md).
+# body is wide enough that the folded sleeves' tips lie 4 cells apart: 2 apart (a body 6 cells wide), the
+# grippers laying them collided. An even number of cells from hem to shoulder puts the hem fold's crease on a
+# row of vertices: across an odd number it falls between two rows, where one edge must stand upright
+# (docs/scene.md).
 SHIRT = Garment(
     name="shirt", size=(0.42, 0.245), count=(13, 7), cut=((0, 0, 2, 3), (10, 0, 12, 3)), rgba=(0.25, 0.45, 0.8, 1),
     points=(("left_hem", (2, 0)), ("right_hem", (10, 0)), ("left_shoulder", (2, 6)), ("right_shoulder", (10, 6)),
